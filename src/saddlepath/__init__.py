@@ -1,0 +1,36 @@
+"""saddlepath: risk-minimizing zero-sum stochastic differential games by path integral control.
+
+Import this package before JAX (or set ``XLA_FLAGS`` yourself) to let the engine
+use every CPU core: XLA runs one fused loop on one core, so on the CPU the
+package asks for one host device per core and shards the sample paths across
+them.  Set ``SADDLEPATH_HOST_DEVICES=off`` to leave ``XLA_FLAGS`` alone, or to a
+number to choose the device count.
+"""
+
+from __future__ import annotations
+
+import os as _os
+import sys as _sys
+
+
+def _configure_host_devices() -> None:
+    setting = _os.environ.get("SADDLEPATH_HOST_DEVICES", "auto")
+    if setting == "off" or "jax" in _sys.modules:
+        return
+    flags = _os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return
+    count = _os.cpu_count() or 1 if setting == "auto" else int(setting)
+    if count > 1:
+        _os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
+_configure_host_devices()
+
+from . import examples, sets  # noqa: E402
+from .estimator import Solution, solve  # noqa: E402
+from .game import Game, LinearizationError  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = ["Game", "LinearizationError", "Solution", "solve", "sets", "examples", "__version__"]

@@ -1,0 +1,305 @@
+"""Path-integral estimates of ξ, J, u*, v* at a state (SPEC §3).
+
+With uncontrolled sample paths from ``(x, t)``, weights ``w_i = exp(−S_i/λ)``
+(times the proposal's likelihood ratio under importance sampling) and the
+first-step normals ``ε_i⁰``:
+
+    ξ   = mean(w),   J = −λ log ξ
+    m   = Σ w_i ε_i⁰ / Σ w_i,   g = Σ(x,t) m / √Δ ≈ Σ Σᵀ ∇ξ/ξ
+    u*  = R_u⁻¹ G_uᵀ M⁺ g,      v* = −R_v⁻¹ G_vᵀ M⁺ g,
+    M   = G_u R_u⁻¹ G_uᵀ − G_v R_v⁻¹ G_vᵀ.
+
+Everything is computed in log space (log-sum-exp), so weights that underflow
+``exp`` (``S/λ`` of 30–50 in the unicycle games) are handled; the effective
+sample size ``(Σw)²/Σw²`` says how many paths carry the estimate.
+"""
+
+from __future__ import annotations
+
+import time
+import weakref
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import random as sprandom
+from .game import Game
+from .rollout import EngineOptions, build_rollout, device_count, dtype_of
+
+__all__ = ["Solution", "solve", "Estimator", "get_estimator", "DEGENERATE_ESS", "trace_count"]
+
+#: below this effective sample size a Solution is flagged ``degenerate``
+DEGENERATE_ESS = 10.0
+
+_TRACES = {"count": 0}
+
+
+def trace_count() -> int:
+    """How many times an estimator has been traced (compiled) in this process."""
+    return _TRACES["count"]
+
+
+@dataclass
+class Solution:
+    """The saddle point at one ``(x, t)``, with its Monte Carlo diagnostics."""
+
+    x: np.ndarray
+    t: float
+    u: np.ndarray  #: agent's saddle-point control u*(x, t)
+    v: np.ndarray  #: adversary's saddle-point control v*(x, t) (empty without an adversary)
+    xi: float  #: desirability ξ = E[exp(−S/λ)]
+    log_xi: float  #: log ξ (finite even where ξ underflows)
+    value: float  #: J = −λ log ξ
+    xi_stderr: float
+    value_stderr: float
+    u_stderr: np.ndarray
+    v_stderr: np.ndarray
+    ess: float  #: effective sample size (Σw)²/Σw²
+    samples: int
+    exit_fraction: float  #: share of sampled paths that exit before T
+    lam: float
+    noise_mean: np.ndarray  #: m = Σ w ε⁰ / Σ w, the weighted first-step noise
+    degenerate: bool = False
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = float("nan")  #: wall time of the call
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+    def __str__(self) -> str:
+        fmt = lambda a: "[" + ", ".join(f"{z:+.4f}" for z in np.atleast_1d(a)) + "]"  # noqa: E731
+        lines = [
+            f"Solution at x={fmt(self.x)}, t={self.t:g}  (λ={self.lam:.4g}, {self.samples} samples)",
+            f"  xi    = {self.xi:.6g} ± {self.xi_stderr:.2g}   (log xi = {self.log_xi:.4f})",
+            f"  value = {self.value:.5f} ± {self.value_stderr:.2g}",
+            f"  u*    = {fmt(self.u)} ± {fmt(self.u_stderr)}",
+        ]
+        if self.v.size:
+            lines.append(f"  v*    = {fmt(self.v)} ± {fmt(self.v_stderr)}")
+        lines.append(f"  ESS   = {self.ess:.1f}   exit fraction = {self.exit_fraction:.3f}")
+        lines += [f"  warning: {w}" for w in self.warnings]
+        return "\n".join(lines)
+
+
+def weighted_stats(logw, eps0, valid):
+    """Self-normalised statistics of one run's weights (all in log space).
+
+    ``logw (S,)``, ``eps0 (S, k)``, ``valid (S,)`` → log ξ, relative stderr of ξ,
+    ESS, weighted mean m of ε⁰ and its covariance."""
+    S_eff = jnp.sum(valid)
+    logw = jnp.where(valid, logw, -jnp.inf)
+    lse = jax.nn.logsumexp(logw)
+    p = jnp.exp(logw - lse)  # normalised weights
+    sum_p2 = jnp.sum(p * p)
+    ess = 1.0 / sum_p2
+    log_xi = lse - jnp.log(S_eff.astype(logw.dtype))
+    rel_se = jnp.sqrt(jnp.maximum(S_eff * sum_p2 - 1.0, 0.0) / jnp.maximum(S_eff - 1.0, 1.0))
+    m = p @ eps0
+    d = eps0 - m
+    cov = (d * (p * p)[:, None]).T @ d
+    return log_xi, rel_se, ess, m, cov
+
+
+class Estimator:
+    """A compiled estimator for one game, batch shape and engine options.
+
+    ``__call__(x (R, n), k0, run_ids (R,), active (R,), key, alpha)`` returns per-run
+    arrays; compiled once, reused for every state, time and key."""
+
+    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
+                 unaware: bool = False, feedback: Callable | None = None):
+        self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
+        self.lam = game.lam
+        self.lam_unaware = game.without_adversary().lam if unaware else None
+        dt_ = dtype_of(opts.dtype)
+        ndev = device_count(opts)
+        P = runs * samples
+        P_pad = -(-P // ndev) * ndev
+        self.paths = P_pad
+        rollout = build_rollout(game, P_pad, opts, feedback=feedback)
+        lam, lam_u = self.lam, self.lam_unaware
+        n, k = game.n, game.k
+        sqrt_dt = float(np.sqrt(game.dt))
+        Ru_inv = np.linalg.inv(game.R_u_matrix)
+        Rv_inv = np.linalg.inv(game.R_v_matrix) if game.has_adversary else np.zeros((0, 0))
+        t0, dt = float(game.t0), float(game.dt)
+
+        def gains(x, t):
+            """Maps from m to u*, v* (and ũ* for the unaware agent) at one state."""
+            Sg = game.Sigma_at(x, t)
+            Gu = game.G_u_at(x, t)
+            Mp = jnp.linalg.pinv(game.M_at(x, t))
+            Au = jnp.asarray(Ru_inv, x.dtype) @ Gu.T @ Mp @ Sg / sqrt_dt
+            if game.has_adversary:
+                Av = -jnp.asarray(Rv_inv, x.dtype) @ game.G_v_at(x, t).T @ Mp @ Sg / sqrt_dt
+            else:
+                Av = jnp.zeros((0, k), x.dtype)
+            Mu = Gu @ jnp.asarray(Ru_inv, x.dtype) @ Gu.T
+            Aun = jnp.asarray(Ru_inv, x.dtype) @ Gu.T @ jnp.linalg.pinv(Mu) @ Sg / sqrt_dt
+            return Au, Av, Aun
+
+        def run(x, k0, run_ids, active, key, alpha):
+            _TRACES["count"] += 1
+            x = x.astype(dt_)
+            xs = jnp.repeat(x, samples, axis=0)
+            ids = (run_ids.astype(jnp.uint32)[:, None] * jnp.uint32(samples)
+                   + jnp.arange(samples, dtype=jnp.uint32)[None, :]).reshape(-1)
+            valid = jnp.repeat(active, samples)
+            pad = P_pad - P
+            if pad:
+                xs = jnp.concatenate([xs, jnp.repeat(xs[:1], pad, axis=0)])
+                ids = jnp.concatenate([ids, jnp.zeros(pad, jnp.uint32)])
+                valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
+            o = rollout(xs, valid, ids, k0, key, alpha)
+            sl = slice(0, P)
+            cost = o.cost[sl].reshape(runs, samples)
+            exited = o.exited[sl].reshape(runs, samples)
+            lr = o.log_lr[sl].reshape(runs, samples)
+            finite = o.finite[sl].reshape(runs, samples)
+            valid_rs = valid[sl].reshape(runs, samples)
+            t = jnp.asarray(t0, dt_) + jnp.asarray(k0, dt_) * jnp.asarray(dt, dt_)
+            # first-step noise in units of the *uncontrolled* increment dw/√Δ
+            eps0 = sprandom.normals(key, ids[sl], k0, k, dt_).reshape(runs, samples, k)
+            a0 = jnp.broadcast_to(alpha[jnp.minimum(k0, game.steps - 1)].astype(dt_), (runs, k))
+            if feedback is not None:
+                a0 = a0 + jax.vmap(feedback, in_axes=(0, None))(x, t).astype(dt_)
+            eps0 = eps0 + a0[:, None, :] * sqrt_dt
+            Au, Av, Aun = jax.vmap(gains, in_axes=(0, None))(x, t)
+
+            def per_run(lamv, A_list):
+                logw = -cost / lamv + lr
+                log_xi, rel_se, ess, m, cov = jax.vmap(weighted_stats)(logw, eps0, valid_rs)
+                outs = []
+                for A in A_list:
+                    mean = jnp.einsum("rck,rk->rc", A, m)
+                    var = jnp.einsum("rck,rkj,rcj->rc", A, cov, A)
+                    outs.append((mean, jnp.sqrt(jnp.maximum(var, 0.0))))
+                return log_xi, rel_se, ess, m, outs
+
+            log_xi, rel_se, ess, m, ((u, u_se), (v, v_se)) = per_run(lam, [Au, Av])
+            res = dict(log_xi=log_xi, rel_se=rel_se, ess=ess, m=m, u=u, u_se=u_se, v=v, v_se=v_se,
+                       exit_fraction=jnp.sum(exited & valid_rs, axis=1) / jnp.maximum(jnp.sum(valid_rs, axis=1), 1),
+                       nonfinite=jnp.sum(~finite & valid_rs, axis=1))
+            if lam_u is not None:
+                lxu, _, essu, _, ((uu, uu_se),) = per_run(lam_u, [Aun])
+                res.update(u_unaware=uu, u_unaware_se=uu_se, ess_unaware=essu)
+            return res
+
+        self._run = jax.jit(run)
+        self.zero_alpha = jnp.zeros((game.steps, game.k), dt_)
+
+    def __call__(self, x, k0, run_ids, active, key, alpha=None):
+        alpha = self.zero_alpha if alpha is None else alpha
+        return self._run(x, jnp.int32(k0), run_ids, active, jnp.uint32(key), alpha)
+
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def get_estimator(game: Game, runs: int, samples: int, opts: EngineOptions, unaware: bool = False,
+                  feedback: Callable | None = None) -> Estimator:
+    """The cached :class:`Estimator` for these settings (compiled once per process)."""
+    per_game = _CACHE.setdefault(game, {})
+    key = (runs, samples, opts, unaware, feedback)
+    if key not in per_game:
+        per_game[key] = Estimator(game, runs, samples, opts, unaware=unaware, feedback=feedback)
+    return per_game[key]
+
+
+def time_index(game: Game, t: float | None) -> int:
+    """Grid index of ``t`` (``None`` means ``t0``); raises unless ``t0 <= t < T`` on the grid."""
+    if t is None:
+        return 0
+    t = float(t)
+    if not np.isfinite(t) or t < game.t0 or t >= game.T:
+        raise ValueError(f"t={t} is outside [t0, T) = [{game.t0}, {game.T})")
+    k = round((t - game.t0) / game.dt)
+    if abs(game.t0 + k * game.dt - t) > 1e-6 * game.dt + 1e-12:
+        raise ValueError(f"t={t} is not on the time grid t0 + k*dt (dt={game.dt})")
+    if k >= game.steps:
+        raise ValueError(f"t={t} leaves no step before T={game.T}")
+    return int(k)
+
+
+def check_state(game: Game, x) -> np.ndarray:
+    """Validate one state: shape ``(n,)``, finite, strictly inside the safe set."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != (game.n,):
+        raise ValueError(f"state x must have shape ({game.n},), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"state x={x.tolist()} is not finite")
+    d = float(game.safe_set.signed_distance(jnp.asarray(x, jnp.float32)))
+    if not d > 0:
+        raise ValueError(f"state x={x.tolist()} is outside the safe set (signed distance {d:.4g} <= 0)")
+    return x
+
+
+def solution_from(res: dict, i: int, game: Game, est: Estimator, x: np.ndarray, t: float,
+                  prefix: str = "") -> Solution:
+    """Build the :class:`Solution` of run ``i`` from an estimator's per-run output."""
+    nonfinite = int(res["nonfinite"][i])
+    if nonfinite:
+        raise FloatingPointError(
+            f"the dynamics produced non-finite values on {nonfinite} of {est.samples} sample paths "
+            f"from x={np.asarray(x).tolist()}, t={t}: check f, Sigma, V and psi (or reduce dt)")
+    lam = est.lam
+    log_xi = float(res["log_xi"][i])
+    rel = float(res["rel_se"][i])
+    xi = float(np.exp(log_xi))
+    ess = float(res["ess"][i])
+    warnings = []
+    degenerate = ess < DEGENERATE_ESS
+    if degenerate:
+        warnings.append(f"degenerate weights: effective sample size {ess:.1f} of {est.samples}; "
+                        "a handful of paths carry all the weight, so u, v and their standard errors are unreliable "
+                        "(use more samples or importance sampling)")
+    vals = [log_xi, rel, ess]
+    if not np.all(np.isfinite(vals)):
+        raise FloatingPointError(f"non-finite estimate (log xi={log_xi}, rel. stderr={rel}, ESS={ess})")
+    return Solution(
+        x=np.asarray(x, float), t=float(t),
+        u=np.asarray(res["u"][i], float), v=np.asarray(res["v"][i], float),
+        xi=xi, log_xi=log_xi, value=-lam * log_xi,
+        xi_stderr=xi * rel, value_stderr=lam * rel,
+        u_stderr=np.asarray(res["u_se"][i], float), v_stderr=np.asarray(res["v_se"][i], float),
+        ess=ess, samples=est.samples, exit_fraction=float(res["exit_fraction"][i]), lam=lam,
+        noise_mean=np.asarray(res["m"][i], float), degenerate=degenerate, warnings=warnings)
+
+
+def solve(game: Game, x, t: float | None = None, samples: int = 10_000, seed: int = 0, *,
+          bridge: bool = True, dtype: str = "float32", compaction: bool = True,
+          proposal=None) -> Solution:
+    """Estimate ξ, J, u*, v* at ``(x, t)`` from ``samples`` uncontrolled paths.
+
+    Parameters
+    ----------
+    game: the :class:`~saddlepath.Game`; its λ is computed (and Assumption 1 checked) first.
+    x: state of shape ``(n,)`` strictly inside the safe set.
+    t: time on the grid ``t0 + k dt`` with ``t0 <= t < T``; ``None`` means ``t0``.
+    samples: number of sample paths.
+    seed: the same seed gives the same result on the same machine (for any device count).
+    bridge: Brownian-bridge exit correction (``False`` reproduces the paper's grid check).
+    dtype: ``"float32"`` (default) or ``"float64"``.
+    proposal: importance-sampling proposal (see :mod:`saddlepath.importance`), or ``None``.
+    """
+    if int(samples) < 2:
+        raise ValueError(f"samples must be at least 2, got {samples}")
+    x = check_state(game, x)
+    k0 = time_index(game, t)
+    opts = EngineOptions(bridge=bool(bridge), dtype=dtype, compaction=bool(compaction))
+    key = sprandom.derive_key(seed, 0x501)
+    if proposal is not None:
+        from .importance import solve_with_proposal
+
+        return solve_with_proposal(game, x, k0, int(samples), opts, key, proposal)
+    est = get_estimator(game, 1, int(samples), opts)
+    t_start = time.perf_counter()
+    res = est(jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key)
+    res = jax.device_get(res)
+    sol = solution_from(res, 0, game, est, x, game.t0 + k0 * game.dt)
+    sol.seconds = time.perf_counter() - t_start
+    return sol

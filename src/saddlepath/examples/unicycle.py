@@ -1,0 +1,40 @@
+"""Unicycle navigation under a bounded adversarial disturbance (paper §IV-A)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..game import Game
+from ..sets import Box
+
+#: open outer box (lo, hi) of the positions
+UNICYCLE_OUTER = ((-0.5, -0.5), (0.1, 0.1))
+#: closed rectangular obstacles (lo, hi) of the positions, from the authors' code
+UNICYCLE_OBSTACLES = (((-0.3, -0.4), (-0.2, -0.25)), ((-0.3, -0.15), (-0.1, 0.0)))
+
+
+def unicycle(gamma2: float = 2.0, eta: float = 0.67, k: float = 0.2, sigma: float = 0.1, nu: float = 0.1,
+             T: float = 10.0, dt: float = 0.01, t0: float = 0.0) -> Game:
+    """State ``(p_x, p_y, s, θ)``; ``R_u = I``, ``R_v = γ² I``, ``Σ = G_u diag(σ, ν)``.
+
+    ``V = ψ = p_x² + p_y²``; safe set = outer box minus the two obstacles.
+    ``λ = σ²/(1 − 1/γ²)`` (requires ``σ = ν`` and ``γ² > 1``; :attr:`Game.lam` checks)."""
+    G = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    safe = Box(*UNICYCLE_OUTER, dims=(0, 1))
+    for lo, hi in UNICYCLE_OBSTACLES:
+        safe = safe - Box(lo, hi, dims=(0, 1))
+
+    def f(x, t):
+        px, py, s, th = x[0], x[1], x[2], x[3]
+        return -k * x + jnp.stack([s * jnp.cos(th), s * jnp.sin(th), jnp.zeros_like(s), jnp.zeros_like(s)])
+
+    def V(x, t):
+        return x[0] ** 2 + x[1] ** 2
+
+    def psi(x):
+        return x[0] ** 2 + x[1] ** 2
+
+    return Game(safe_set=safe, f=f, G_u=G, G_v=G, Sigma=G @ np.diag([sigma, nu]), R_u=np.eye(2),
+                R_v=gamma2 * np.eye(2), V=V, psi=psi, eta=eta, t0=t0, T=T, dt=dt, name="unicycle",
+                params=dict(gamma2=gamma2, eta=eta, k=k, sigma=sigma, nu=nu, T=T, dt=dt, t0=t0))

@@ -1,0 +1,203 @@
+"""The rollout engine: many Euler–Maruyama sample paths, stopped at exit or ``T``.
+
+One call simulates a batch of paths of the *uncontrolled* process
+``dx = f dt + Σ (α dt + dw)`` (``α = 0`` unless an importance-sampling proposal
+is given) from per-path start states at a common time index ``k0``, and returns
+each path's cost ``S = φ(x(t_f)) + ∫ V dt``, whether it exited, and the log
+likelihood ratio of the proposal.
+
+Design (see the README's *Engine* section):
+
+* the time index ``k0`` is a traced argument and the loop is a ``while_loop``
+  that runs only the remaining ``N − k0`` steps: a shrinking horizon never
+  recompiles;
+* paths that have exited stop costing work: the batch is compacted (alive paths
+  first) and halved whenever at most half of it is still alive;
+* the noise is counter-based (:mod:`saddlepath.random`): a path's numbers depend
+  only on ``(key, id, step)``, so compaction and sharding do not change results;
+* the batch is sharded over all local devices with ``shard_map`` (the CPU's
+  host devices here, GPUs there), one independent loop per device;
+* exit between grid points is detected with a Brownian-bridge correction
+  derived from the safe set's signed distance ``d`` and the local noise
+  ``σ_d = ‖Σᵀ∇d‖``: a step between two safe points exits with probability
+  ``exp(−2 d₀ d₁ / (σ_d² Δ))``.  Where the boundary carries no noise the
+  correction is exactly zero and is compiled out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax.sharding import Mesh, PartitionSpec
+
+from . import random as sprandom
+from .game import Game
+
+__all__ = ["EngineOptions", "RolloutOutput", "build_rollout", "device_count", "dtype_of"]
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """Static choices of the engine (each distinct value compiles once)."""
+
+    bridge: bool = True  #: Brownian-bridge exit correction (False: plain grid check, as in the paper)
+    dtype: str = "float32"  #: "float32" or "float64" (the latter enables JAX's x64 mode)
+    compaction: bool = True  #: drop exited paths from the working set
+    min_width: int = 128  #: smallest working set per device before compaction stops
+    devices: int | None = None  #: number of local devices to shard over (None: all)
+
+
+@dataclass
+class RolloutOutput:
+    cost: jax.Array  # (P,) path cost S (φ + ∫V dt)
+    exited: jax.Array  # (P,) bool, left the safe set before T
+    log_lr: jax.Array  # (P,) log likelihood ratio of the proposal (0 without one)
+    finite: jax.Array  # (P,) bool, the path stayed finite
+
+
+def dtype_of(name: str):
+    if name == "float32":
+        return jnp.float32
+    if name == "float64":
+        if not jax.config.jax_enable_x64:
+            jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    raise ValueError(f"dtype must be 'float32' or 'float64', got {name!r}")
+
+
+def device_count(opts: EngineOptions) -> int:
+    n = len(jax.devices())
+    return n if opts.devices is None else max(1, min(n, int(opts.devices)))
+
+
+def _widths(P: int, opts: EngineOptions) -> list[int]:
+    ws = [P]
+    if opts.compaction:
+        while ws[-1] // 2 >= opts.min_width:
+            ws.append(ws[-1] // 2)
+    return ws
+
+
+def build_rollout(game: Game, paths: int, opts: EngineOptions,
+                  feedback: Callable | None = None) -> Callable:
+    """Compile-ready rollout over ``paths`` paths (a multiple of the device count).
+
+    Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha (N, k))
+    -> RolloutOutput``; ``alpha`` is the open-loop proposal (zeros: plain sampling)
+    and ``feedback(x, t)`` an optional state-feedback proposal in the noise channel."""
+    dt_ = dtype_of(opts.dtype)
+    ndev = device_count(opts)
+    if paths % ndev:
+        raise ValueError(f"paths={paths} must be a multiple of the device count {ndev}")
+    local_P = paths // ndev
+    N, kdim = game.steps, game.k
+    t0, dt = float(game.t0), float(game.dt)
+    sqrt_dt = float(np.sqrt(dt))
+    eta = float(game.eta)
+    sdf = game.safe_set.signed_distance
+    use_bridge = opts.bridge and not game.bridge_is_trivial()
+    Sig_c = game._Sigma_const
+    widths = _widths(local_P, opts)
+
+    f_v = jax.vmap(game.drift, in_axes=(0, None))
+    V_v = jax.vmap(game.state_cost, in_axes=(0, None))
+    psi_v = jax.vmap(game.terminal_cost)
+    Sig_v = jax.vmap(game.Sigma_at, in_axes=(0, None))
+    if use_bridge:
+        sdf_v = jax.vmap(jax.value_and_grad(sdf))
+    else:
+        def sdf_v(x):
+            return jax.vmap(sdf)(x), None
+    fb_v = jax.vmap(feedback, in_axes=(0, None)) if feedback is not None else None
+
+    def local(x, alive, ids, k0, key, alpha):
+        x = x.astype(dt_)
+        m0, g0 = sdf_v(x)
+        alive = alive & (m0 > 0)
+        state = dict(x=x, alive=alive, srun=jnp.zeros(x.shape[0], dt_), lr=jnp.zeros(x.shape[0], dt_),
+                     m=m0, ids=ids, slot=jnp.arange(x.shape[0], dtype=jnp.int32))
+        if use_bridge:
+            state["g"] = g0
+        out = dict(x=state["x"], alive=state["alive"], srun=state["srun"], lr=state["lr"])
+
+        def body(carry):
+            k, s = carry
+            t = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
+            xk, live = s["x"], s["alive"]
+            eps = sprandom.normals(key, s["ids"], k, kdim, dt_)
+            if Sig_c is not None:
+                Sg = jnp.asarray(Sig_c, dt_)
+                noise_dir = eps @ Sg.T
+            else:
+                SgB = Sig_v(xk, t)
+                noise_dir = jnp.einsum("pnk,pk->pn", SgB, eps)
+            xn = xk + f_v(xk, t) * dt + noise_dir * sqrt_dt
+            a = jnp.broadcast_to(alpha[jnp.minimum(k, N - 1)].astype(dt_), eps.shape)
+            if fb_v is not None:
+                a = a + fb_v(xk, t).astype(dt_)
+            # α drift in the noise channel and its Girsanov log-weight
+            drift_a = a @ jnp.asarray(Sig_c, dt_).T if Sig_c is not None else jnp.einsum("pnk,pk->pn", SgB, a)
+            xn = xn + drift_a * dt
+            dlr = -jnp.sum(a * eps, axis=-1) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=-1) * dt
+            srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
+            lr = s["lr"] + jnp.where(live, dlr, 0.0)
+            m1, g1 = sdf_v(xn)
+            out_ = ~(m1 > 0)
+            if use_bridge:
+                SgT = (jnp.asarray(Sig_c, dt_).T[None] if Sig_c is not None else jnp.swapaxes(SgB, 1, 2))
+                sd = jnp.sum((SgT @ s["g"][..., None])[..., 0] ** 2, axis=-1)  # σ_d² = ‖Σᵀ∇d‖²
+                expo = -2.0 * jnp.maximum(s["m"], 0.0) * jnp.maximum(m1, 0.0) / jnp.maximum(sd * dt, 1e-30)
+                p = jnp.where(sd > 0, jnp.exp(expo), 0.0)
+                u = sprandom.uniforms(key, s["ids"], k, 0, dt_)
+                out_ = out_ | (u < p)
+            new = dict(s)
+            new["x"] = jnp.where(live[:, None], xn, xk)
+            new["alive"] = live & ~out_
+            new["srun"], new["lr"] = srun, lr
+            new["m"] = jnp.where(live, m1, s["m"])
+            if use_bridge:
+                new["g"] = jnp.where(live[:, None], g1, s["g"])
+            return k + 1, new
+
+        k = jnp.asarray(k0, jnp.int32)
+        for i, _w in enumerate(widths):
+            nxt = widths[i + 1] if i + 1 < len(widths) else 0
+
+            def cond(carry, nxt=nxt):
+                kk, s = carry
+                cnt = jnp.sum(s["alive"].astype(jnp.int32))
+                return (kk < N) & (cnt > nxt)
+
+            k, state = lax.while_loop(cond, body, (k, state))
+            slot = state["slot"]
+            for name in out:
+                out[name] = out[name].at[slot].set(state[name])
+            if nxt:
+                order = jnp.argsort(~state["alive"], stable=True)[:nxt]
+                state = {name: v[order] for name, v in state.items()}
+
+        xf = out["x"]
+        exited = ~out["alive"]
+        term = jnp.where(exited, jnp.asarray(eta, dt_), psi_v(xf))
+        cost = out["srun"] + term
+        finite = jnp.all(jnp.isfinite(xf), axis=-1) & jnp.isfinite(cost)
+        return cost, exited, out["lr"], finite
+
+    if ndev == 1:
+        fn = local
+    else:
+        mesh = Mesh(np.asarray(jax.devices()[:ndev]), ("paths",))
+        ps = PartitionSpec("paths")
+        fn = jax.shard_map(local, mesh=mesh, in_specs=(ps, ps, ps, PartitionSpec(), PartitionSpec(), PartitionSpec()),
+                           out_specs=(ps, ps, ps, ps), check_vma=False)
+
+    def rollout(x_start, alive0, ids, k0, key, alpha):
+        cost, exited, lr, finite = fn(x_start, alive0, ids, k0, key, alpha)
+        return RolloutOutput(cost=cost, exited=exited, log_lr=lr, finite=finite)
+
+    return rollout

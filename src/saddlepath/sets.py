@@ -1,0 +1,255 @@
+"""Safe sets as signed-distance functions.
+
+Every set is described by ``signed_distance(x)``: positive strictly inside the
+set, non-positive outside, and (for the primitives) equal to the Euclidean
+distance to the boundary measured in the chosen state coordinates.  Sets are
+*open*: a state with ``signed_distance(x) <= 0`` has left the set.
+
+Primitives act on chosen coordinates of the state (``dims``), so the unicycle's
+position box ignores speed and heading.  Sets compose with the usual operators::
+
+    outer = Box([-0.5, -0.5], [0.1, 0.1], dims=(0, 1))
+    safe = outer - Box([-0.3, -0.4], [-0.2, -0.25]) - Box([-0.3, -0.15], [-0.1, 0.0])
+    capture_free = ~Ball([0.0, 0.0], 0.1)          # outside a disk
+
+Unions and intersections take the max/min of the members' distances, which is
+exact at the boundary (where exit detection needs it) and a lower bound on the
+distance elsewhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "SafeSet",
+    "Box",
+    "Ball",
+    "HalfSpace",
+    "Everywhere",
+    "Union",
+    "Intersection",
+    "Complement",
+]
+
+
+def _dims(dims: Sequence[int] | None, size: int) -> tuple[int, ...]:
+    if dims is None:
+        return tuple(range(size))
+    dims = tuple(int(d) for d in dims)
+    if len(dims) != size:
+        raise ValueError(f"dims={dims} has {len(dims)} entries, the set has {size} coordinates")
+    if len(set(dims)) != len(dims) or min(dims) < 0:
+        raise ValueError(f"dims={dims} must be distinct non-negative state indices")
+    return dims
+
+
+class SafeSet:
+    """Base class: an open set of states with a signed distance (positive inside)."""
+
+    def signed_distance(self, x: jnp.ndarray) -> jnp.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        return self.signed_distance(x)
+
+    def contains(self, x) -> bool:
+        """Whether the single state ``x`` lies strictly inside the set."""
+        return bool(self.signed_distance(jnp.asarray(x)) > 0)
+
+    @property
+    def coords(self) -> frozenset[int]:
+        """State coordinates the set depends on."""
+        raise NotImplementedError  # pragma: no cover
+
+    def bounds(self) -> dict[int, tuple[float, float]]:
+        """Finite coordinate bounds of a bounded part of the set, where known.
+
+        Used to sample states for checks; coordinates missing from the dict are
+        unbounded (or unknown)."""
+        return {}
+
+    # composition -----------------------------------------------------------
+    def __or__(self, other: SafeSet) -> SafeSet:
+        return Union((self, other))
+
+    def __and__(self, other: SafeSet) -> SafeSet:
+        return Intersection((self, other))
+
+    def __invert__(self) -> SafeSet:
+        return Complement(self)
+
+    def __sub__(self, other: SafeSet) -> SafeSet:
+        return Intersection((self, Complement(other)))
+
+
+@dataclass(frozen=True, eq=False)
+class Box(SafeSet):
+    """Open box ``lo < x[dims] < hi``."""
+
+    lo: Sequence[float]
+    hi: Sequence[float]
+    dims: Sequence[int] | None = None
+    _lo: np.ndarray = field(init=False, repr=False)
+    _hi: np.ndarray = field(init=False, repr=False)
+    _d: tuple[int, ...] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        lo = np.asarray(self.lo, dtype=float).reshape(-1)
+        hi = np.asarray(self.hi, dtype=float).reshape(-1)
+        if lo.shape != hi.shape:
+            raise ValueError(f"Box: lo has shape {lo.shape}, hi has shape {hi.shape}")
+        if not np.all(hi > lo):
+            raise ValueError(f"Box: need hi > lo in every coordinate, got lo={lo}, hi={hi}")
+        object.__setattr__(self, "_lo", lo)
+        object.__setattr__(self, "_hi", hi)
+        object.__setattr__(self, "_d", _dims(self.dims, lo.size))
+
+    def signed_distance(self, x):
+        y = x[jnp.asarray(self._d)]
+        lo = jnp.asarray(self._lo, y.dtype)
+        hi = jnp.asarray(self._hi, y.dtype)
+        # q > 0 outside along a coordinate; exact box SDF (negated: positive inside)
+        q = jnp.maximum(lo - y, y - hi)
+        outside = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2))
+        inside = jnp.minimum(jnp.max(q), 0.0)
+        return -(outside + inside)
+
+    @property
+    def coords(self):
+        return frozenset(self._d)
+
+    def bounds(self):
+        return {d: (float(a), float(b)) for d, a, b in zip(self._d, self._lo, self._hi)}
+
+
+@dataclass(frozen=True, eq=False)
+class Ball(SafeSet):
+    """Open ball ``‖x[dims] − center‖ < radius``."""
+
+    center: Sequence[float]
+    radius: float
+    dims: Sequence[int] | None = None
+    _c: np.ndarray = field(init=False, repr=False)
+    _d: tuple[int, ...] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        c = np.asarray(self.center, dtype=float).reshape(-1)
+        if not float(self.radius) > 0:
+            raise ValueError(f"Ball: radius must be positive, got {self.radius}")
+        object.__setattr__(self, "_c", c)
+        object.__setattr__(self, "_d", _dims(self.dims, c.size))
+
+    def signed_distance(self, x):
+        y = x[jnp.asarray(self._d)] - jnp.asarray(self._c, x.dtype)
+        # safe norm: differentiable at the centre
+        r = jnp.sqrt(jnp.sum(y * y) + jnp.finfo(x.dtype).tiny)
+        return self.radius - r
+
+    @property
+    def coords(self):
+        return frozenset(self._d)
+
+    def bounds(self):
+        r = float(self.radius)
+        return {d: (float(c) - r, float(c) + r) for d, c in zip(self._d, self._c)}
+
+
+@dataclass(frozen=True, eq=False)
+class HalfSpace(SafeSet):
+    """Open half-space ``normal · x[dims] < offset``."""
+
+    normal: Sequence[float]
+    offset: float
+    dims: Sequence[int] | None = None
+    _n: np.ndarray = field(init=False, repr=False)
+    _d: tuple[int, ...] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        nrm = np.asarray(self.normal, dtype=float).reshape(-1)
+        norm = np.linalg.norm(nrm)
+        if not norm > 0:
+            raise ValueError("HalfSpace: normal must be non-zero")
+        object.__setattr__(self, "_n", nrm / norm)
+        object.__setattr__(self, "_off", float(self.offset) / norm)
+        object.__setattr__(self, "_d", _dims(self.dims, nrm.size))
+
+    def signed_distance(self, x):
+        y = x[jnp.asarray(self._d)]
+        return self._off - jnp.dot(jnp.asarray(self._n, x.dtype), y)
+
+    @property
+    def coords(self):
+        return frozenset(self._d)
+
+
+@dataclass(frozen=True, eq=False)
+class Everywhere(SafeSet):
+    """The whole state space (no exit; the game only ends at ``T``)."""
+
+    def signed_distance(self, x):
+        return jnp.asarray(jnp.inf, x.dtype)
+
+    @property
+    def coords(self):
+        return frozenset()
+
+
+@dataclass(frozen=True, eq=False)
+class Union(SafeSet):
+    members: tuple[SafeSet, ...]
+
+    def signed_distance(self, x):
+        return jnp.max(jnp.stack([m.signed_distance(x) for m in self.members]))
+
+    @property
+    def coords(self):
+        return frozenset().union(*(m.coords for m in self.members))
+
+    def bounds(self):
+        parts = [m.bounds() for m in self.members]
+        keys = set.intersection(*(set(p) for p in parts))
+        return {k: (min(p[k][0] for p in parts), max(p[k][1] for p in parts)) for k in keys}
+
+
+@dataclass(frozen=True, eq=False)
+class Intersection(SafeSet):
+    members: tuple[SafeSet, ...]
+
+    def signed_distance(self, x):
+        return jnp.min(jnp.stack([m.signed_distance(x) for m in self.members]))
+
+    @property
+    def coords(self):
+        return frozenset().union(*(m.coords for m in self.members))
+
+    def bounds(self):
+        out: dict[int, tuple[float, float]] = {}
+        for m in self.members:
+            for k, (a, b) in m.bounds().items():
+                if k in out:
+                    out[k] = (max(out[k][0], a), min(out[k][1], b))
+                else:
+                    out[k] = (a, b)
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Complement(SafeSet):
+    """The open complement: ``signed_distance`` negated (the boundary is excluded)."""
+
+    inner: SafeSet
+
+    def signed_distance(self, x):
+        return -self.inner.signed_distance(x)
+
+    @property
+    def coords(self):
+        return self.inner.coords
+
+    def __invert__(self):
+        return self.inner
