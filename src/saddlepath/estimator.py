@@ -107,11 +107,15 @@ def weighted_stats(logw, eps0, valid):
 class Estimator:
     """A compiled estimator for one game, batch shape and engine options.
 
-    ``__call__(x (R, n), k0, run_ids (R,), active (R,), key, alpha)`` returns per-run
-    arrays; compiled once, reused for every state, time and key."""
+    ``__call__(x (R, n), k0, run_ids (R,), active (R,), key, alpha (R, N, k))`` returns
+    per-run arrays (a dict); compiled once, reused for every state, time and key.
+    ``alpha`` (one open-loop noise-channel proposal per run) is used only when
+    the estimator was built with ``proposal=True`` (or a ``feedback`` proposal).
+    With ``unaware=True`` it also returns the unaware agent's ``u_unaware`` from
+    the same paths (the game with ``G_v = 0`` and its own λ)."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
-                 unaware: bool = False, feedback: Callable | None = None):
+                 unaware: bool = False, proposal: bool = False, feedback: Callable | None = None):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
         self.lam = game.lam
         self.lam_unaware = game.without_adversary().lam if unaware else None
@@ -120,7 +124,9 @@ class Estimator:
         P = runs * samples
         P_pad = -(-P // ndev) * ndev
         self.paths = P_pad
-        rollout = build_rollout(game, P_pad, opts, feedback=feedback)
+        proposal = bool(proposal or feedback is not None)
+        self.proposal = proposal
+        rollout = build_rollout(game, P_pad, opts, proposal=proposal, feedback=feedback)
         lam, lam_u = self.lam, self.lam_unaware
         n, k = game.n, game.k
         sqrt_dt = float(np.sqrt(game.dt))
@@ -149,12 +155,14 @@ class Estimator:
             ids = (run_ids.astype(jnp.uint32)[:, None] * jnp.uint32(samples)
                    + jnp.arange(samples, dtype=jnp.uint32)[None, :]).reshape(-1)
             valid = jnp.repeat(active, samples)
+            group = jnp.repeat(jnp.arange(runs, dtype=jnp.int32), samples)
             pad = P_pad - P
             if pad:
                 xs = jnp.concatenate([xs, jnp.repeat(xs[:1], pad, axis=0)])
                 ids = jnp.concatenate([ids, jnp.zeros(pad, jnp.uint32)])
                 valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
-            o = rollout(xs, valid, ids, k0, key, alpha)
+                group = jnp.concatenate([group, jnp.zeros(pad, jnp.int32)])
+            o = rollout(xs, valid, ids, k0, key, alpha, group)
             sl = slice(0, P)
             cost = o.cost[sl].reshape(runs, samples)
             exited = o.exited[sl].reshape(runs, samples)
@@ -164,10 +172,11 @@ class Estimator:
             t = jnp.asarray(t0, dt_) + jnp.asarray(k0, dt_) * jnp.asarray(dt, dt_)
             # first-step noise in units of the *uncontrolled* increment dw/√Δ
             eps0 = sprandom.normals(key, ids[sl], k0, k, dt_).reshape(runs, samples, k)
-            a0 = jnp.broadcast_to(alpha[jnp.minimum(k0, game.steps - 1)].astype(dt_), (runs, k))
-            if feedback is not None:
-                a0 = a0 + jax.vmap(feedback, in_axes=(0, None))(x, t).astype(dt_)
-            eps0 = eps0 + a0[:, None, :] * sqrt_dt
+            if proposal:
+                a0 = alpha[:, jnp.minimum(k0, game.steps - 1)].astype(dt_)
+                if feedback is not None:
+                    a0 = a0 + jax.vmap(feedback, in_axes=(0, None))(x, t).astype(dt_)
+                eps0 = eps0 + a0[:, None, :] * sqrt_dt
             Au, Av, Aun = jax.vmap(gains, in_axes=(0, None))(x, t)
 
             def per_run(lamv, A_list):
@@ -190,7 +199,7 @@ class Estimator:
             return res
 
         self._run = jax.jit(run)
-        self.zero_alpha = jnp.zeros((game.steps, game.k), dt_)
+        self.zero_alpha = jnp.zeros((runs, game.steps, game.k), dt_) if proposal else jnp.zeros((1, 1, game.k), dt_)
 
     def __call__(self, x, k0, run_ids, active, key, alpha=None):
         alpha = self.zero_alpha if alpha is None else alpha
@@ -201,12 +210,12 @@ _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def get_estimator(game: Game, runs: int, samples: int, opts: EngineOptions, unaware: bool = False,
-                  feedback: Callable | None = None) -> Estimator:
+                  proposal: bool = False, feedback: Callable | None = None) -> Estimator:
     """The cached :class:`Estimator` for these settings (compiled once per process)."""
     per_game = _CACHE.setdefault(game, {})
-    key = (runs, samples, opts, unaware, feedback)
+    key = (runs, samples, opts, unaware, proposal, feedback)
     if key not in per_game:
-        per_game[key] = Estimator(game, runs, samples, opts, unaware=unaware, feedback=feedback)
+        per_game[key] = Estimator(game, runs, samples, opts, unaware=unaware, proposal=proposal, feedback=feedback)
     return per_game[key]
 
 

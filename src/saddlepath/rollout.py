@@ -83,13 +83,17 @@ def _widths(P: int, opts: EngineOptions) -> list[int]:
     return ws
 
 
-def build_rollout(game: Game, paths: int, opts: EngineOptions,
+def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = False,
                   feedback: Callable | None = None) -> Callable:
     """Compile-ready rollout over ``paths`` paths (a multiple of the device count).
 
-    Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha (N, k))
-    -> RolloutOutput``; ``alpha`` is the open-loop proposal (zeros: plain sampling)
-    and ``feedback(x, t)`` an optional state-feedback proposal in the noise channel."""
+    Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha, group (P,))
+    -> RolloutOutput``.  With ``proposal=True`` the paths are sampled from
+    ``dx = f dt + Σ(α dt + dw)`` with the open-loop ``alpha[group, k]`` (shape
+    ``(G, N, k)``: one sequence per group of paths, e.g. per closed-loop run) plus
+    ``feedback(x, t)`` if given, and ``log_lr`` accumulates the Girsanov log
+    likelihood ratio ``−∫αᵀdw − ½∫‖α‖²dt``.  Without a proposal ``alpha`` and
+    ``group`` are ignored and the α terms are compiled out."""
     dt_ = dtype_of(opts.dtype)
     ndev = device_count(opts)
     if paths % ndev:
@@ -115,12 +119,14 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions,
             return jax.vmap(sdf)(x), None
     fb_v = jax.vmap(feedback, in_axes=(0, None)) if feedback is not None else None
 
-    def local(x, alive, ids, k0, key, alpha):
+    def local(x, alive, ids, k0, key, alpha, group):
         x = x.astype(dt_)
         m0, g0 = sdf_v(x)
         alive = alive & (m0 > 0)
         state = dict(x=x, alive=alive, srun=jnp.zeros(x.shape[0], dt_), lr=jnp.zeros(x.shape[0], dt_),
                      m=m0, ids=ids, slot=jnp.arange(x.shape[0], dtype=jnp.int32))
+        if proposal:
+            state["group"] = group
         if use_bridge:
             state["g"] = g0
         out = dict(x=state["x"], alive=state["alive"], srun=state["srun"], lr=state["lr"])
@@ -137,15 +143,17 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions,
                 SgB = Sig_v(xk, t)
                 noise_dir = jnp.einsum("pnk,pk->pn", SgB, eps)
             xn = xk + f_v(xk, t) * dt + noise_dir * sqrt_dt
-            a = jnp.broadcast_to(alpha[jnp.minimum(k, N - 1)].astype(dt_), eps.shape)
-            if fb_v is not None:
-                a = a + fb_v(xk, t).astype(dt_)
-            # α drift in the noise channel and its Girsanov log-weight
-            drift_a = a @ jnp.asarray(Sig_c, dt_).T if Sig_c is not None else jnp.einsum("pnk,pk->pn", SgB, a)
-            xn = xn + drift_a * dt
-            dlr = -jnp.sum(a * eps, axis=-1) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=-1) * dt
+            lr = s["lr"]
+            if proposal:
+                a = alpha[s["group"], jnp.minimum(k, N - 1)].astype(dt_)
+                if fb_v is not None:
+                    a = a + fb_v(xk, t).astype(dt_)
+                # α drift in the noise channel and its Girsanov log-weight
+                drift_a = a @ jnp.asarray(Sig_c, dt_).T if Sig_c is not None else jnp.einsum("pnk,pk->pn", SgB, a)
+                xn = xn + drift_a * dt
+                dlr = -jnp.sum(a * eps, axis=-1) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=-1) * dt
+                lr = lr + jnp.where(live, dlr, 0.0)
             srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
-            lr = s["lr"] + jnp.where(live, dlr, 0.0)
             m1, g1 = sdf_v(xn)
             out_ = ~(m1 > 0)
             if use_bridge:
@@ -193,11 +201,16 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions,
     else:
         mesh = Mesh(np.asarray(jax.devices()[:ndev]), ("paths",))
         ps = PartitionSpec("paths")
-        fn = jax.shard_map(local, mesh=mesh, in_specs=(ps, ps, ps, PartitionSpec(), PartitionSpec(), PartitionSpec()),
+        fn = jax.shard_map(local, mesh=mesh,
+                           in_specs=(ps, ps, ps, PartitionSpec(), PartitionSpec(), PartitionSpec(), ps),
                            out_specs=(ps, ps, ps, ps), check_vma=False)
 
-    def rollout(x_start, alive0, ids, k0, key, alpha):
-        cost, exited, lr, finite = fn(x_start, alive0, ids, k0, key, alpha)
+    def rollout(x_start, alive0, ids, k0, key, alpha=None, group=None):
+        if alpha is None:
+            alpha = jnp.zeros((1, 1, game.k), dt_)
+        if group is None:
+            group = jnp.zeros(x_start.shape[0], jnp.int32)
+        cost, exited, lr, finite = fn(x_start, alive0, ids, k0, key, alpha, group)
         return RolloutOutput(cost=cost, exited=exited, log_lr=lr, finite=finite)
 
     return rollout
