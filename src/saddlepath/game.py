@@ -320,16 +320,19 @@ def _linearization_constant(game: Game, points: int = 64, rtol: float = 1e-6) ->
 
     def mats(x, t):
         S = game.Sigma_at(x, t)
-        return S @ S.T, game.M_at(x, t)
+        Gu = game.G_u_at(x, t)
+        Mu = Gu @ jnp.asarray(np.linalg.inv(game.R_u_matrix), x.dtype) @ Gu.T
+        return S @ S.T, game.M_at(x, t), Mu
 
     with jax.enable_x64(True):
-        A, M = jax.vmap(mats)(jnp.asarray(X, jnp.float64), jnp.asarray(ts, jnp.float64))
+        A, M, MU = jax.vmap(mats)(jnp.asarray(X, jnp.float64), jnp.asarray(ts, jnp.float64))
+    MU = np.asarray(MU, dtype=float)
     A = np.asarray(A, dtype=float)
     M = np.asarray(M, dtype=float)
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(M))):
         raise ValueError("Sigma, G_u or G_v returned non-finite values at states of the safe set")
     lams = []
-    for x, t, a, mm in zip(X, ts, A, M):
+    for x, t, a, mm, mu in zip(X, ts, A, M, MU):
         na = np.linalg.norm(a)
         if na == 0:
             raise LinearizationError(
@@ -340,12 +343,15 @@ def _linearization_constant(game: Game, points: int = 64, rtol: float = 1e-6) ->
         restricted = noise_dirs.T @ mm @ noise_dirs
         ev = np.linalg.eigvalsh(restricted)
         nm = np.linalg.norm(mm)
-        if nm == 0 or np.max(np.abs(ev)) <= 1e-12 * max(nm, 1e-300):
+        # the agent's own channels first: noise where G_u R_u^-1 G_u^T vanishes is uncontrolled
+        evu = np.linalg.eigvalsh(noise_dirs.T @ mu @ noise_dirs)
+        if evu.min() <= 1e-12 * max(np.linalg.norm(mu), 1e-300):
             raise LinearizationError(
                 "noise enters outside the control channels: Sigma Sigma^T has directions where "
-                "G_u R_u^-1 G_u^T - G_v R_v^-1 G_v^T vanishes "
+                "the agent's G_u R_u^-1 G_u^T vanishes "
                 f"(at x={np.round(x, 4).tolist()}, t={t:.3g})")
-        if ev.max() <= 0:
+        # the agent acts on every noise direction: M vanishing or negative there is the adversary's doing
+        if nm == 0 or ev.max() <= 1e-12 * np.linalg.norm(mu):
             raise LinearizationError(
                 "the adversary's control authority is not smaller than the agent's on the noise channel: "
                 "G_u R_u^-1 G_u^T - G_v R_v^-1 G_v^T is not positive where the noise acts "

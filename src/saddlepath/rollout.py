@@ -38,7 +38,7 @@ from jax.sharding import Mesh, PartitionSpec
 from . import random as sprandom
 from .game import Game
 
-__all__ = ["EngineOptions", "RolloutOutput", "build_rollout", "device_count", "dtype_of"]
+__all__ = ["EngineOptions", "RolloutOutput", "build_rollout", "bridge_crossing_probability", "device_count", "dtype_of"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,7 @@ class EngineOptions:
     compaction: bool = True  #: drop exited paths from the working set
     min_width: int = 128  #: smallest working set per device before compaction stops
     devices: int | None = None  #: number of local devices to shard over (None: all)
+    unroll: int = 1  #: Euler steps per loop iteration (steps past T are masked; >1 measured slower on CPU)
 
 
 @dataclass
@@ -73,6 +74,20 @@ def dtype_of(name: str):
 def device_count(opts: EngineOptions) -> int:
     n = len(jax.devices())
     return n if opts.devices is None else max(1, min(n, int(opts.devices)))
+
+
+def bridge_crossing_probability(d0, d1, grad0, SigT, dt: float):
+    """Probability that a Brownian bridge between two safe points crosses the boundary.
+
+    ``d0``, ``d1`` are the signed distances at the two ends (positive inside),
+    ``grad0`` the distance's gradient at the first end and ``SigT`` the
+    transposed noise matrix there (batched ``(P, k, n)`` or ``(1, k, n)``):
+    ``σ_d = ‖Σᵀ∇d‖`` is the distance's local noise and the crossing probability of
+    a flat boundary is ``exp(−2 d₀ d₁ / (σ_d² Δ))`` (exact for Brownian motion
+    with constant drift and a half-space).  Zero where ``σ_d = 0``."""
+    sd = jnp.sum((SigT @ grad0[..., None])[..., 0] ** 2, axis=-1)
+    expo = -2.0 * jnp.maximum(d0, 0.0) * jnp.maximum(d1, 0.0) / jnp.maximum(sd * dt, 1e-30)
+    return jnp.where(sd > 0, jnp.exp(expo), 0.0)
 
 
 def _widths(P: int, opts: EngineOptions) -> list[int]:
@@ -108,69 +123,83 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     Sig_c = game._Sigma_const
     widths = _widths(local_P, opts)
 
-    f_v = jax.vmap(game.drift, in_axes=(0, None))
-    V_v = jax.vmap(game.state_cost, in_axes=(0, None))
-    psi_v = jax.vmap(game.terminal_cost)
-    Sig_v = jax.vmap(game.Sigma_at, in_axes=(0, None))
+    # Structure-of-arrays layout inside the loop: states are (n, P), so every
+    # coordinate is a contiguous vector and XLA's fused loops vectorize.
+    f_v = jax.vmap(game.drift, in_axes=(1, None), out_axes=1)
+    V_v = jax.vmap(game.state_cost, in_axes=(1, None))
+    psi_v = jax.vmap(game.terminal_cost, in_axes=1)
+    Sig_v = jax.vmap(game.Sigma_at, in_axes=(1, None), out_axes=2)  # (n, k, P)
     if use_bridge:
-        sdf_v = jax.vmap(jax.value_and_grad(sdf))
+        sdf_v = jax.vmap(jax.value_and_grad(sdf), in_axes=1, out_axes=(0, 1))
     else:
+        margin = game.safe_set.margin
+
         def sdf_v(x):
-            return jax.vmap(sdf)(x), None
-    fb_v = jax.vmap(feedback, in_axes=(0, None)) if feedback is not None else None
+            return jax.vmap(margin, in_axes=1)(x), None
+    fb_v = jax.vmap(feedback, in_axes=(1, None), out_axes=1) if feedback is not None else None
+    unroll = max(1, int(opts.unroll))
+
+    def one_step(k, s, key, alpha):
+        t = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
+        xk, live = s["x"], s["alive"] & (k < N)
+        eps = sprandom.normals(key, s["ids"], k, kdim, dt_, axis=0)  # (k, P)
+        eps = lax.optimization_barrier(eps)  # materialize once: keeps XLA from recomputing it per consumer
+        if Sig_c is not None:
+            Sg = jnp.asarray(Sig_c, dt_)
+            noise_dir = Sg @ eps
+        else:
+            SgB = Sig_v(xk, t)
+            noise_dir = jnp.einsum("nkp,kp->np", SgB, eps)
+        xn = xk + f_v(xk, t) * dt + noise_dir * sqrt_dt
+        lr = s["lr"]
+        if proposal:
+            a = alpha[s["group"], jnp.minimum(k, N - 1)].astype(dt_).T  # (k, P)
+            if fb_v is not None:
+                a = a + fb_v(xk, t).astype(dt_)
+            # α drift in the noise channel and its Girsanov log-weight
+            drift_a = jnp.asarray(Sig_c, dt_) @ a if Sig_c is not None else jnp.einsum("nkp,kp->np", SgB, a)
+            xn = xn + drift_a * dt
+            dlr = -jnp.sum(a * eps, axis=0) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=0) * dt
+            lr = lr + jnp.where(live, dlr, 0.0)
+        srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
+        xn = lax.optimization_barrier(xn)
+        m1, g1 = sdf_v(xn)
+        out_ = ~(m1 > 0)
+        if use_bridge:
+            SgT = jnp.asarray(Sig_c, dt_).T[None] if Sig_c is not None else jnp.transpose(SgB, (2, 1, 0))
+            p = bridge_crossing_probability(s["m"], m1, s["g"].T, SgT, dt)
+            u = sprandom.uniforms(key, s["ids"], k, 0, dt_)
+            out_ = out_ | (u < p)
+        new = dict(s)
+        new["x"] = jnp.where(live[None], xn, xk)
+        new["alive"] = s["alive"] & ~(live & out_)
+        new["srun"], new["lr"] = srun, lr
+        if use_bridge:
+            new["m"] = jnp.where(live, m1, s["m"])
+            new["g"] = jnp.where(live[None], g1, s["g"])
+        return new
 
     def local(x, alive, ids, k0, key, alpha, group):
-        x = x.astype(dt_)
+        x = x.astype(dt_).T  # (n, P)
         m0, g0 = sdf_v(x)
         alive = alive & (m0 > 0)
-        state = dict(x=x, alive=alive, srun=jnp.zeros(x.shape[0], dt_), lr=jnp.zeros(x.shape[0], dt_),
-                     m=m0, ids=ids, slot=jnp.arange(x.shape[0], dtype=jnp.int32))
+        P_ = x.shape[1]
+        state = dict(x=x, alive=alive, srun=jnp.zeros(P_, dt_), lr=jnp.zeros(P_, dt_),
+                     ids=ids, slot=jnp.arange(P_, dtype=jnp.int32))
+        if use_bridge:
+            state["m"], state["g"] = m0, g0
         if proposal:
             state["group"] = group
-        if use_bridge:
-            state["g"] = g0
         out = dict(x=state["x"], alive=state["alive"], srun=state["srun"], lr=state["lr"])
 
         def body(carry):
             k, s = carry
-            t = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
-            xk, live = s["x"], s["alive"]
-            eps = sprandom.normals(key, s["ids"], k, kdim, dt_)
-            if Sig_c is not None:
-                Sg = jnp.asarray(Sig_c, dt_)
-                noise_dir = eps @ Sg.T
-            else:
-                SgB = Sig_v(xk, t)
-                noise_dir = jnp.einsum("pnk,pk->pn", SgB, eps)
-            xn = xk + f_v(xk, t) * dt + noise_dir * sqrt_dt
-            lr = s["lr"]
-            if proposal:
-                a = alpha[s["group"], jnp.minimum(k, N - 1)].astype(dt_)
-                if fb_v is not None:
-                    a = a + fb_v(xk, t).astype(dt_)
-                # α drift in the noise channel and its Girsanov log-weight
-                drift_a = a @ jnp.asarray(Sig_c, dt_).T if Sig_c is not None else jnp.einsum("pnk,pk->pn", SgB, a)
-                xn = xn + drift_a * dt
-                dlr = -jnp.sum(a * eps, axis=-1) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=-1) * dt
-                lr = lr + jnp.where(live, dlr, 0.0)
-            srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
-            m1, g1 = sdf_v(xn)
-            out_ = ~(m1 > 0)
-            if use_bridge:
-                SgT = (jnp.asarray(Sig_c, dt_).T[None] if Sig_c is not None else jnp.swapaxes(SgB, 1, 2))
-                sd = jnp.sum((SgT @ s["g"][..., None])[..., 0] ** 2, axis=-1)  # σ_d² = ‖Σᵀ∇d‖²
-                expo = -2.0 * jnp.maximum(s["m"], 0.0) * jnp.maximum(m1, 0.0) / jnp.maximum(sd * dt, 1e-30)
-                p = jnp.where(sd > 0, jnp.exp(expo), 0.0)
-                u = sprandom.uniforms(key, s["ids"], k, 0, dt_)
-                out_ = out_ | (u < p)
-            new = dict(s)
-            new["x"] = jnp.where(live[:, None], xn, xk)
-            new["alive"] = live & ~out_
-            new["srun"], new["lr"] = srun, lr
-            new["m"] = jnp.where(live, m1, s["m"])
-            if use_bridge:
-                new["g"] = jnp.where(live[:, None], g1, s["g"])
-            return k + 1, new
+            for j in range(unroll):
+                s = one_step(k + j, s, key, alpha)
+            return k + unroll, s
+
+        def take(s, order):
+            return {name: (v[:, order] if v.ndim == 2 else v[order]) for name, v in s.items()}
 
         k = jnp.asarray(k0, jnp.int32)
         for i, _w in enumerate(widths):
@@ -184,16 +213,17 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
             k, state = lax.while_loop(cond, body, (k, state))
             slot = state["slot"]
             for name in out:
-                out[name] = out[name].at[slot].set(state[name])
+                v = state[name]
+                out[name] = out[name].at[:, slot].set(v) if v.ndim == 2 else out[name].at[slot].set(v)
             if nxt:
                 order = jnp.argsort(~state["alive"], stable=True)[:nxt]
-                state = {name: v[order] for name, v in state.items()}
+                state = take(state, order)
 
         xf = out["x"]
         exited = ~out["alive"]
         term = jnp.where(exited, jnp.asarray(eta, dt_), psi_v(xf))
         cost = out["srun"] + term
-        finite = jnp.all(jnp.isfinite(xf), axis=-1) & jnp.isfinite(cost)
+        finite = jnp.all(jnp.isfinite(xf), axis=0) & jnp.isfinite(cost)
         return cost, exited, out["lr"], finite
 
     if ndev == 1:

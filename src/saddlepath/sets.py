@@ -48,6 +48,13 @@ def _dims(dims: Sequence[int] | None, size: int) -> tuple[int, ...]:
     return dims
 
 
+def _take(x, dims: tuple[int, ...]):
+    """``x[dims]`` by static slicing (a gather would defeat XLA's loop fusion)."""
+    if dims == tuple(range(dims[0], dims[0] + len(dims))):
+        return x[dims[0]:dims[0] + len(dims)]
+    return jnp.stack([x[d] for d in dims])
+
+
 class SafeSet:
     """Base class: an open set of states with a signed distance (positive inside)."""
 
@@ -55,6 +62,13 @@ class SafeSet:
         raise NotImplementedError
 
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        return self.signed_distance(x)
+
+    def margin(self, x: jnp.ndarray) -> jnp.ndarray:
+        """A cheap function with the sign of :meth:`signed_distance` (positive inside).
+
+        Used for exit detection where no distance is needed (no bridge
+        correction); primitives avoid square roots."""
         return self.signed_distance(x)
 
     def contains(self, x) -> bool:
@@ -110,14 +124,21 @@ class Box(SafeSet):
         object.__setattr__(self, "_d", _dims(self.dims, lo.size))
 
     def signed_distance(self, x):
-        y = x[jnp.asarray(self._d)]
+        y = _take(x, self._d)
         lo = jnp.asarray(self._lo, y.dtype)
         hi = jnp.asarray(self._hi, y.dtype)
         # q > 0 outside along a coordinate; exact box SDF (negated: positive inside)
         q = jnp.maximum(lo - y, y - hi)
-        outside = jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2))
+        s2 = jnp.sum(jnp.maximum(q, 0.0) ** 2)
+        # sqrt through a double where: its gradient at 0 (every interior point) would be 0 * inf = nan,
+        # which silently disabled the Brownian-bridge exit correction (it needs ∇d) for boxes
+        outside = jnp.where(s2 > 0, jnp.sqrt(jnp.where(s2 > 0, s2, 1.0)), 0.0)
         inside = jnp.minimum(jnp.max(q), 0.0)
         return -(outside + inside)
+
+    def margin(self, x):
+        y = _take(x, self._d)
+        return -jnp.max(jnp.maximum(jnp.asarray(self._lo, y.dtype) - y, y - jnp.asarray(self._hi, y.dtype)))
 
     @property
     def coords(self):
@@ -145,10 +166,14 @@ class Ball(SafeSet):
         object.__setattr__(self, "_d", _dims(self.dims, c.size))
 
     def signed_distance(self, x):
-        y = x[jnp.asarray(self._d)] - jnp.asarray(self._c, x.dtype)
+        y = _take(x, self._d) - jnp.asarray(self._c, x.dtype)
         # safe norm: differentiable at the centre
         r = jnp.sqrt(jnp.sum(y * y) + jnp.finfo(x.dtype).tiny)
         return self.radius - r
+
+    def margin(self, x):
+        y = _take(x, self._d) - jnp.asarray(self._c, x.dtype)
+        return self.radius**2 - jnp.sum(y * y)
 
     @property
     def coords(self):
@@ -179,7 +204,7 @@ class HalfSpace(SafeSet):
         object.__setattr__(self, "_d", _dims(self.dims, nrm.size))
 
     def signed_distance(self, x):
-        y = x[jnp.asarray(self._d)]
+        y = _take(x, self._d)
         return self._off - jnp.dot(jnp.asarray(self._n, x.dtype), y)
 
     @property
@@ -206,6 +231,9 @@ class Union(SafeSet):
     def signed_distance(self, x):
         return jnp.max(jnp.stack([m.signed_distance(x) for m in self.members]))
 
+    def margin(self, x):
+        return jnp.max(jnp.stack([m.margin(x) for m in self.members]))
+
     @property
     def coords(self):
         return frozenset().union(*(m.coords for m in self.members))
@@ -222,6 +250,9 @@ class Intersection(SafeSet):
 
     def signed_distance(self, x):
         return jnp.min(jnp.stack([m.signed_distance(x) for m in self.members]))
+
+    def margin(self, x):
+        return jnp.min(jnp.stack([m.margin(x) for m in self.members]))
 
     @property
     def coords(self):
@@ -246,6 +277,9 @@ class Complement(SafeSet):
 
     def signed_distance(self, x):
         return -self.inner.signed_distance(x)
+
+    def margin(self, x):
+        return -self.inner.margin(x)
 
     @property
     def coords(self):

@@ -1,0 +1,347 @@
+"""Playing the game: closed-loop simulation with online path-integral decisions.
+
+At every step ``dt`` of every run, the players' controls are estimated at the
+current ``(x, t)`` from fresh uncontrolled sample paths (one batch serves both
+players, and the unaware agent too), the *true* system moves one
+Euler–Maruyama step with its own independent noise, and a run stops when it
+leaves the safe set (the same bridge-corrected rule as the estimator) or at
+``T``.  All runs of a batch advance together in one compiled step; a run's
+randomness depends only on ``(seed, run index)``, so results do not depend on
+the batch size and an interrupted experiment can resume exactly.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import random as sprandom
+from .estimator import check_state, get_estimator
+from .game import Game
+from .policies import Feedback, Saddle, Unaware, Zero, as_policy
+from .rollout import EngineOptions, bridge_crossing_probability, dtype_of
+from .stats import wilson_interval
+
+__all__ = ["Rollouts", "simulate", "simulate_runs"]
+
+
+@dataclass
+class Rollouts:
+    """Outcome of closed-loop runs.
+
+    Per-run arrays are indexed by run; ``trajectories`` has shape
+    ``(runs, steps + 1, n)`` with the state frozen after a run ends."""
+
+    game: dict
+    runs: int
+    samples: int
+    seed: int
+    agent: str
+    adversary: str
+    bridge: bool
+    run_ids: np.ndarray
+    failed: np.ndarray  #: (runs,) bool: left the safe set before T
+    exit_time: np.ndarray  #: (runs,) time of exit (NaN if the run stayed safe)
+    trajectories: np.ndarray  #: (runs, steps + 1, n)
+    agent_cost: np.ndarray  #: ∫(½uᵀR_u u + V)dt + φ
+    adversary_energy: np.ndarray  #: ∫vᵀv dt
+    game_cost: np.ndarray  #: agent_cost − ½∫vᵀR_v v dt (the game's payoff C)
+    ess: np.ndarray  #: (runs, steps) effective sample size of each decision (NaN after the end)
+    seconds: float = float("nan")  #: wall time of the simulation
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def failure_probability(self) -> float:
+        return float(np.mean(self.failed)) if self.runs else float("nan")
+
+    @property
+    def ci(self) -> tuple[float, float]:
+        """95 % Wilson interval of the failure probability."""
+        return wilson_interval(int(np.sum(self.failed)), int(self.runs))
+
+    def summary(self) -> dict:
+        lo, hi = self.ci
+        return dict(game=self.game, runs=self.runs, samples=self.samples, seed=self.seed, agent=self.agent,
+                    adversary=self.adversary, bridge=self.bridge, failure_probability=self.failure_probability,
+                    ci=[lo, hi], failures=int(np.sum(self.failed)),
+                    mean_agent_cost=float(np.mean(self.agent_cost)),
+                    mean_adversary_energy=float(np.mean(self.adversary_energy)),
+                    mean_game_cost=float(np.mean(self.game_cost)),
+                    median_ess=float(np.nanmedian(self.ess)) if np.isfinite(self.ess).any() else float("nan"),
+                    seconds=self.seconds, seconds_per_run=self.seconds / max(self.runs, 1), **self.extra)
+
+    def run_records(self) -> list[dict]:
+        """One JSON-friendly record per run (outcome, costs, trajectory)."""
+        out = []
+        for i in range(self.runs):
+            out.append(dict(run=int(self.run_ids[i]), failed=bool(self.failed[i]),
+                            exit_time=None if np.isnan(self.exit_time[i]) else float(self.exit_time[i]),
+                            agent_cost=float(self.agent_cost[i]), adversary_energy=float(self.adversary_energy[i]),
+                            game_cost=float(self.game_cost[i]),
+                            trajectory=_trim(self.trajectories[i]).tolist(),
+                            ess=[None if not np.isfinite(e) else round(float(e), 2) for e in self.ess[i]]))
+        return out
+
+    @staticmethod
+    def concatenate(parts: Sequence[Rollouts]) -> Rollouts:
+        first = parts[0]
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        return Rollouts(game=first.game, runs=sum(p.runs for p in parts), samples=first.samples, seed=first.seed,
+                        agent=first.agent, adversary=first.adversary, bridge=first.bridge, run_ids=cat("run_ids"),
+                        failed=cat("failed"), exit_time=cat("exit_time"), trajectories=cat("trajectories"),
+                        agent_cost=cat("agent_cost"), adversary_energy=cat("adversary_energy"),
+                        game_cost=cat("game_cost"), ess=cat("ess"), seconds=sum(p.seconds for p in parts),
+                        extra=first.extra)
+
+    @staticmethod
+    def from_records(records: Sequence[dict], meta: dict, steps: int, n: int) -> Rollouts:
+        """Rebuild from :meth:`run_records` output (used by ``--resume``)."""
+        R = len(records)
+        traj = np.zeros((R, steps + 1, n), np.float32)
+        ess = np.full((R, steps), np.nan)
+        for i, r in enumerate(records):
+            tr = np.asarray(r["trajectory"], np.float32)
+            traj[i, : len(tr)] = tr
+            traj[i, len(tr):] = tr[-1]
+            e = np.asarray([np.nan if z is None else z for z in r["ess"]], float)
+            ess[i, : len(e)] = e
+        get = lambda k: np.asarray([r[k] for r in records])  # noqa: E731
+        return Rollouts(game=meta["game"], runs=R, samples=meta["samples"], seed=meta["seed"], agent=meta["agent"],
+                        adversary=meta["adversary"], bridge=meta["bridge"], run_ids=get("run"),
+                        failed=get("failed").astype(bool),
+                        exit_time=np.asarray([np.nan if r["exit_time"] is None else r["exit_time"] for r in records]),
+                        trajectories=traj, agent_cost=get("agent_cost").astype(float),
+                        adversary_energy=get("adversary_energy").astype(float),
+                        game_cost=get("game_cost").astype(float), ess=ess,
+                        seconds=float(meta.get("seconds", float("nan"))))
+
+
+def _trim(traj: np.ndarray) -> np.ndarray:
+    """Drop the frozen tail of a trajectory (keep the exit state)."""
+    d = np.any(traj[1:] != traj[:-1], axis=1)
+    last = int(np.nonzero(d)[0][-1]) + 2 if d.any() else 1
+    return np.round(traj[:last].astype(float), 6)
+
+
+def _policy_name(p) -> str:
+    return getattr(p, "name", str(p))
+
+
+def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int = 0, agent="saddle",
+             adversary="saddle", *, bridge: bool = True, dtype: str = "float32", batch: int | None = None,
+             importance: bool = False, progress: bool = True, on_batch: Callable | None = None,
+             skip: Sequence[int] = ()) -> Rollouts:
+    """Play the game ``runs`` times from ``x0`` with online path-integral decisions.
+
+    Parameters
+    ----------
+    game, x0: the game and the start state (strictly inside the safe set).
+    runs: number of independent closed-loop runs.
+    samples: sample paths per decision.
+    seed: randomness of run ``r`` depends only on ``(seed, r)``.
+    agent: ``"saddle"`` (u*), ``"unaware"`` (ũ*, the single-agent policy),
+        ``"none"`` or a policy (:mod:`saddlepath.policies`) / callable ``(x, t) -> u``.
+    adversary: ``"saddle"`` (v*), ``"none"``, a :func:`~saddlepath.policies.Scaled`
+        saddle or a callable ``(x, t) -> v``.
+    bridge: Brownian-bridge exit correction for the estimator *and* the true system.
+    batch: runs advanced together per compiled step (default: all, capped so
+        that ``batch × samples <= 2·10⁶`` paths).
+    importance: warm-started importance sampling (:mod:`saddlepath.importance`).
+    progress: show a progress bar over runs and steps.
+    on_batch: called with each finished batch's :class:`Rollouts` (for
+        incremental saving).
+    skip: run indices already done (``--resume``); they are not simulated.
+    """
+    x0 = check_state(game, x0)
+    ag = as_policy(agent, "agent")
+    ad = as_policy(adversary, "adversary")
+    if not game.has_adversary and not isinstance(ad, Zero):
+        ad = Zero()
+    if int(runs) < 1 or int(samples) < 2:
+        raise ValueError(f"need runs >= 1 and samples >= 2, got runs={runs}, samples={samples}")
+    todo = [r for r in range(int(runs)) if r not in set(skip)]
+    if batch is None:
+        batch = max(1, min(len(todo) or 1, 2_000_000 // int(samples)))
+    parts = []
+    t_all = time.perf_counter()
+    bar = _progress(progress, total=len(todo) * game.steps, desc=f"{game.name}: {len(todo)} runs")
+    for start in range(0, len(todo), batch):
+        ids = todo[start:start + batch]
+        part = simulate_runs(game, x0, ids, int(samples), seed, ag, ad, bridge=bridge, dtype=dtype,
+                             importance=importance, bar=bar, pad_to=batch)
+        parts.append(part)
+        if on_batch is not None:
+            on_batch(part)
+    if bar is not None:
+        bar.close()
+    if not parts:
+        return _empty(game, samples, seed, ag, ad, bridge)
+    out = Rollouts.concatenate(parts)
+    out.seconds = time.perf_counter() - t_all
+    return out
+
+
+def _empty(game, samples, seed, ag, ad, bridge):
+    z = np.zeros(0)
+    return Rollouts(game=game.describe(), runs=0, samples=samples, seed=seed, agent=_policy_name(ag),
+                    adversary=_policy_name(ad), bridge=bridge, run_ids=z.astype(int), failed=z.astype(bool),
+                    exit_time=z, trajectories=np.zeros((0, game.steps + 1, game.n), np.float32), agent_cost=z,
+                    adversary_energy=z, game_cost=z, ess=np.zeros((0, game.steps)), seconds=0.0)
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
+
+
+_STEPPERS: dict = {}
+
+
+def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, importance: bool):
+    """A compiled ``step(x, alive, m, g, k, run_ids, keys, ...)`` for R runs (cached)."""
+    cache_key = (id(game), R, samples, ag, ad, opts, importance)
+    hit = _STEPPERS.get(cache_key)
+    if hit is not None and hit[0] is game:
+        return hit[1]
+    needs_est = isinstance(ag, Saddle | Unaware) or isinstance(ad, Saddle)
+    est = get_estimator(game, R, samples, opts, unaware=isinstance(ag, Unaware), proposal=importance) if needs_est else None
+    dt_ = dtype_of(opts.dtype)
+    dt = float(game.dt)
+    sqrt_dt = float(np.sqrt(dt))
+    Ru = jnp.asarray(game.R_u_matrix, dt_)
+    Rv = jnp.asarray(game.R_v_matrix, dt_)
+    sdf = game.safe_set.signed_distance
+    use_bridge = opts.bridge and not game.bridge_is_trivial()
+
+    def controls(x, t, res):
+        R_ = x.shape[0]
+        if isinstance(ag, Saddle):
+            u = ag.scale * res["u"]
+        elif isinstance(ag, Unaware):
+            u = res["u_unaware"]
+        elif isinstance(ag, Feedback):
+            u = jax.vmap(ag.fn, in_axes=(0, None))(x, t)
+        else:
+            u = jnp.zeros((R_, game.m), dt_)
+        if isinstance(ad, Saddle):
+            v = ad.scale * res["v"]
+        elif isinstance(ad, Feedback):
+            v = jax.vmap(ad.fn, in_axes=(0, None))(x, t)
+        else:
+            v = jnp.zeros((R_, game.l), dt_)
+        return u.astype(dt_), v.astype(dt_)
+
+    def step(x, alive, k, run_ids, key_est, key_true, alpha):
+        t = jnp.asarray(game.t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
+        if est is not None:
+            res = est._run(x, k, run_ids, alive, key_est, alpha)
+        else:
+            res = {}
+        u, v = controls(x, t, res)
+        f = jax.vmap(game.drift, in_axes=(0, None))(x, t)
+        Gu = jax.vmap(game.G_u_at, in_axes=(0, None))(x, t)
+        Gv = jax.vmap(game.G_v_at, in_axes=(0, None))(x, t)
+        Sg = jax.vmap(game.Sigma_at, in_axes=(0, None))(x, t)
+        eps = sprandom.normals(key_true, run_ids.astype(jnp.uint32), k, game.k, dt_)
+        xn = (x + (f + jnp.einsum("rnm,rm->rn", Gu, u) + jnp.einsum("rnl,rl->rn", Gv, v)) * dt
+              + jnp.einsum("rnk,rk->rn", Sg, eps) * sqrt_dt)
+        d0, g0 = jax.vmap(jax.value_and_grad(sdf))(x)
+        d1 = jax.vmap(sdf)(xn)
+        out = ~(d1 > 0)
+        if use_bridge:
+            p = bridge_crossing_probability(d0, d1, g0, jnp.swapaxes(Sg, 1, 2), dt)
+            out = out | (sprandom.uniforms(key_true, run_ids.astype(jnp.uint32), k, 0, dt_) < p)
+        V = jax.vmap(game.state_cost, in_axes=(0, None))(x, t)
+        ctrl = 0.5 * jnp.einsum("rm,mn,rn->r", u, Ru, u)
+        adv_q = 0.5 * jnp.einsum("rl,lj,rj->r", v, Rv, v)
+        energy = jnp.sum(v * v, axis=-1) * dt
+        finite = jnp.all(jnp.isfinite(xn), axis=-1) & jnp.all(jnp.isfinite(u), axis=-1) & jnp.all(jnp.isfinite(v), axis=-1)
+        ess = res.get("ess", jnp.full(x.shape[0], jnp.nan, dt_))
+        xn = jnp.where(alive[:, None], xn, x)
+        return dict(x=xn, alive=alive & ~out, exited_now=alive & out, running=(ctrl + V) * dt,
+                    adv=adv_q * dt, energy=energy, ess=ess, finite=finite | ~alive, res=res, u=u, v=v)
+
+    fn = jax.jit(step)
+    _STEPPERS[cache_key] = (game, (fn, est))
+    return fn, est
+
+
+def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: int, ag, ad, *, bridge: bool = True,
+                  dtype: str = "float32", importance: bool = False, bar=None, pad_to: int | None = None) -> Rollouts:
+    """Simulate the given run indices together (one compiled batch); see :func:`simulate`."""
+    opts = EngineOptions(bridge=bool(bridge), dtype=dtype)
+    R_real = len(run_ids)
+    R = max(R_real, pad_to or R_real)
+    fn, est = _stepper(game, R, samples, ag, ad, opts, importance)
+    dt_ = dtype_of(dtype)
+    N, n = game.steps, game.n
+    ids = np.zeros(R, np.uint32)
+    ids[:R_real] = run_ids
+    alive = np.zeros(R, bool)
+    alive[:R_real] = True
+    x = np.repeat(np.asarray(x0, float)[None], R, axis=0)
+    traj = np.zeros((R, N + 1, n), np.float32)
+    traj[:, 0] = x
+    running = np.zeros(R)
+    adv = np.zeros(R)
+    energy = np.zeros(R)
+    ess = np.full((R, N), np.nan)
+    exit_step = np.full(R, -1)
+    warm = None
+    if importance:
+        from .importance import WarmStart
+
+        warm = WarmStart(game, R, samples)
+    x_j = jnp.asarray(x, dt_)
+    alive_j = jnp.asarray(alive)
+    ids_j = jnp.asarray(ids)
+    t_start = time.perf_counter()
+    k = 0
+    for k in range(N):
+        key_est = sprandom.derive_key(seed, 0xE57, k)
+        key_true = sprandom.derive_key(seed, 0x7E0, k)
+        alpha = warm.alpha() if warm is not None else (est.zero_alpha if est is not None else jnp.zeros((1, 1, game.k), dt_))
+        o = fn(x_j, alive_j, jnp.int32(k), ids_j, jnp.uint32(key_est), jnp.uint32(key_true), alpha)
+        h = jax.device_get({key: o[key] for key in ("x", "alive", "exited_now", "running", "adv", "energy", "ess", "finite")})
+        live = np.asarray(alive_j)
+        if not np.all(h["finite"]):
+            bad = int(np.nonzero(~h["finite"])[0][0])
+            raise FloatingPointError(f"closed loop became non-finite in run {int(ids[bad])} at t={game.t0 + k * game.dt:g}: "
+                                     "check the dynamics and the policies")
+        running += np.where(live, h["running"], 0.0)
+        adv += np.where(live, h["adv"], 0.0)
+        energy += np.where(live, h["energy"], 0.0)
+        ess[:, k] = np.where(live, h["ess"], np.nan)
+        exit_step = np.where(h["exited_now"], k + 1, exit_step)
+        traj[:, k + 1] = h["x"]
+        if warm is not None:
+            warm.update(o["res"], x_j, k, key_est, alive_j)
+        x_j, alive_j = o["x"], o["alive"]
+        if bar is not None:
+            bar.update(int(live[:R_real].sum()))
+            bar.set_postfix(t=f"{game.t0 + (k + 1) * game.dt:.2f}", alive=int(np.asarray(h["alive"])[:R_real].sum()))
+        if not np.any(h["alive"]):
+            break
+    if bar is not None:
+        left = (N - 1 - k) * 0
+        bar.update(left)
+    seconds = time.perf_counter() - t_start
+    xf = traj[np.arange(R), np.where(exit_step > 0, exit_step, N)]
+    failed = exit_step > 0
+    psi = np.asarray(jax.vmap(game.terminal_cost)(jnp.asarray(xf, dt_)), float)
+    phi = np.where(failed, float(game.eta), psi)
+    agent_cost = running + phi
+    sl = slice(0, R_real)
+    return Rollouts(game=game.describe(), runs=R_real, samples=samples, seed=seed, agent=_policy_name(ag),
+                    adversary=_policy_name(ad), bridge=bool(bridge), run_ids=np.asarray(run_ids, int),
+                    failed=failed[sl], exit_time=np.where(failed, game.t0 + exit_step * game.dt, np.nan)[sl],
+                    trajectories=traj[sl], agent_cost=agent_cost[sl], adversary_energy=energy[sl],
+                    game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds)

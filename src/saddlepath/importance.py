@@ -1,0 +1,639 @@
+"""Importance sampling for the path-integral estimates: proposals, warm starts, diagnostics.
+
+Proposals
+---------
+A proposal adds a drift ``α`` *in the noise channel* to the sampled paths,
+
+    dx = f dt + Σ (α dt + dw),        α = α_open[k] (+ α_fb(x, t)),
+
+and the engine reweights each path by the Girsanov likelihood ratio of the
+uncontrolled law ``P`` with respect to the proposal ``Q``.  Per Euler step, with
+``ε ~ N(0, I)`` the proposal's normals and ``dw = α Δ + √Δ ε`` the increment seen
+by the uncontrolled process,
+
+    log dP/dQ = [−‖dw‖² + ‖dw − αΔ‖²] / (2Δ) = −αᵀε √Δ − ½ ‖α‖² Δ,
+
+summed over the steps a path takes before it stops (the stopping time is a
+function of the path, so the stopped ratio is exact).  The Brownian-bridge exit
+probability depends only on a step's end points, and a Brownian bridge does not
+depend on the drift, so it needs no correction.  Therefore, with
+``w = exp(−S/λ)``,
+
+    ξ = E_P[w] = E_Q[w · dP/dQ],      m = E_P[w ε⁰_P] / E_P[w]
+
+where ``ε⁰_P = dw⁰/√Δ = ε⁰ + α⁰ √Δ`` is the first increment *in units of the
+uncontrolled noise*: the first-step term of the u*, v* estimates gains the
+proposal's own first-step drift ``α⁰√Δ`` (``α⁰ = α_open[k0] + α_fb(x, t0)``).
+The engine (:class:`saddlepath.estimator.Estimator`) implements exactly this;
+the tests check it.
+
+* :class:`OpenLoop` — a time-indexed sequence ``α[k]``;
+* :class:`Feedback` — a state feedback ``α(x, t)`` (plus an optional open-loop part).
+
+``saddlepath.solve(game, x, t, proposal=...)`` uses them through
+:func:`solve_with_proposal`; a proposal whose effective sample size falls below
+its ``min_ess`` is reported and replaced by the plain estimator.
+
+Warm starts (iterative path integral)
+-------------------------------------
+The zero-variance proposal is the optimally controlled process, whose
+noise-channel drift is ``α* = Σᵀ∇ log ξ``; its best *open-loop* approximation in
+the cross-entropy sense (minimise ``KL(Q* ‖ Q_α)`` over the sequence ``α``, with
+``dQ*/dP = w/ξ``, for the stopped process) is
+
+    α_k = E_P[w 1{k < τ} dw_k] / (Δ E_P[w 1{k < τ}])
+        = α_k^old + Σ_i p_i 1{alive_i,k} ε_{i,k} / (√Δ Σ_i p_i 1{alive_i,k}),
+
+``p_i`` the normalised IS weights of the samples drawn under ``α^old`` and
+``1{alive_i,k}`` whether path ``i`` was still running at step ``k``.  Since the
+normals are counter-based (:mod:`saddlepath.random`), every path's noise can be
+recomputed after the rollout; :class:`WarmStart` replays the heaviest paths
+(``top`` per run, which carry all but a negligible share of the weight) step by
+step to get both their noise and when they stopped.  After a decision the
+updated sequence is the proposal of the next decision (the alpha array is
+indexed by *absolute* step, so "shifting" is advancing the decision index).
+Any proposal keeps the estimators consistent; a better one only lowers their
+variance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import weakref
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import random as sprandom
+from .estimator import DEGENERATE_ESS, Solution, get_estimator, solution_from
+from .game import Game
+from .rollout import EngineOptions, build_rollout, device_count, dtype_of
+
+__all__ = [
+    "Proposal",
+    "OpenLoop",
+    "Feedback",
+    "as_proposal",
+    "solve_with_proposal",
+    "WarmStart",
+    "WarmState",
+    "path_moments",
+]
+
+
+# ============================================================== proposals
+class Proposal:
+    """Base class of importance-sampling proposals (noise-channel drifts ``α``).
+
+    Attributes common to all proposals:
+
+    min_ess: below this effective sample size the proposal counts as
+        degenerate (default :data:`saddlepath.estimator.DEGENERATE_ESS`).
+    fallback: on degeneracy, recompute with the plain estimator (default) and
+        say so in ``Solution.warnings``; ``False`` returns the IS estimate with a warning.
+    """
+
+    min_ess: float = DEGENERATE_ESS
+    fallback: bool = True
+
+    #: state feedback ``α_fb(x, t) -> (k,)`` or None
+    feedback: Callable | None = None
+
+    def sequence(self, game: Game, k0: int) -> np.ndarray:
+        """The open-loop part as an absolute-indexed ``(N, k)`` array (rows ``< k0`` unused)."""
+        raise NotImplementedError  # pragma: no cover
+
+
+def _resolve_sequence(alpha, start: int | None, game: Game, k0: int) -> np.ndarray:
+    N, k = game.steps, game.k
+    a = np.asarray(alpha, dtype=float)
+    if a.ndim == 1:
+        if a.shape != (k,):
+            raise ValueError(f"a constant proposal must have shape (k,) = ({k},), got {a.shape}")
+        a = np.broadcast_to(a, (N, k))
+        start = 0
+    if a.ndim != 2 or a.shape[1] != k:
+        raise ValueError(f"an open-loop proposal must have shape (rows, k) with k={k} (noise dimension), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("the proposal alpha has non-finite entries")
+    rows = a.shape[0]
+    if start is None:
+        if rows == N:
+            start = 0
+        elif rows == N - k0:
+            start = k0
+        else:
+            raise ValueError(
+                f"open-loop proposal has {rows} rows: expected N={N} (absolute steps 0..N-1) or the remaining "
+                f"horizon N-k0={N - k0} (steps k0..N-1) at k0={k0}; pass start= to say which step row 0 is")
+    start = int(start)
+    if start > k0 or start + rows < N:
+        raise ValueError(f"open-loop proposal covers steps {start}..{start + rows - 1} but the estimate at k0={k0} "
+                         f"needs steps {k0}..{N - 1}")
+    out = np.zeros((N, k))
+    lo = k0 - start
+    out[k0:] = a[lo:lo + N - k0]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class OpenLoop(Proposal):
+    """Open-loop proposal: the drift ``α[k]`` on the Euler step from ``t0 + kΔ`` to ``t0 + (k+1)Δ``.
+
+    ``alpha`` is one of
+
+    * ``(N, k)``: absolute step indices ``0 … N−1`` (``N = game.steps``); rows
+      before the decision's step are ignored;
+    * ``(N − k0, k)``: the remaining horizon of a decision at step ``k0``, row 0
+      being step ``k0`` (recognised by its length; use ``start`` when ambiguous);
+    * ``(k,)``: a constant drift.
+
+    ``start`` (optional) fixes the absolute step of row 0.  ``α`` is in units of
+    the noise channel: the sampled process is ``dx = f dt + Σ(α dt + dw)``.
+    """
+
+    alpha: Any
+    start: int | None = None
+    min_ess: float = DEGENERATE_ESS
+    fallback: bool = True
+
+    def sequence(self, game: Game, k0: int) -> np.ndarray:
+        return _resolve_sequence(self.alpha, self.start, game, k0)
+
+
+@dataclass(frozen=True, eq=False)
+class Feedback(Proposal):
+    """State-feedback proposal ``α(x, t) = fn(x, t) (+ alpha[k])``.
+
+    ``fn`` is written for **one** state ``x`` of shape ``(n,)`` with
+    ``jax.numpy`` and returns shape ``(k,)``.  The compiled estimator is cached
+    per ``fn`` object, so keep one :class:`Feedback` (or one ``fn``) and reuse it.
+    ``alpha`` is an optional open-loop part indexed as in :class:`OpenLoop`.
+    """
+
+    fn: Callable
+    alpha: Any = None
+    start: int | None = None
+    min_ess: float = DEGENERATE_ESS
+    fallback: bool = True
+
+    @property
+    def feedback(self) -> Callable:  # type: ignore[override]
+        return self.fn
+
+    def sequence(self, game: Game, k0: int) -> np.ndarray:
+        if self.alpha is None:
+            return np.zeros((game.steps, game.k))
+        return _resolve_sequence(self.alpha, self.start, game, k0)
+
+
+def as_proposal(obj) -> Proposal:
+    """A :class:`Proposal` from a proposal, an array (open loop), a callable (feedback) or a :class:`WarmState`."""
+    if isinstance(obj, Proposal):
+        return obj
+    if isinstance(obj, WarmState):
+        return obj.proposal(0)
+    if callable(obj):
+        return Feedback(obj)
+    return OpenLoop(obj)
+
+
+def _check_feedback(game: Game, fn: Callable, x: np.ndarray, t: float) -> None:
+    try:
+        out = np.asarray(fn(jnp.asarray(x, jnp.float32), jnp.float32(t)))
+    except Exception as e:  # noqa: BLE001 - re-raised with context
+        raise ValueError(f"evaluating the feedback proposal at x={x.tolist()}, t={t} failed: {e}") from e
+    if out.shape != (game.k,):
+        raise ValueError(f"the feedback proposal must return shape (k,) = ({game.k},), got {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"the feedback proposal is not finite at x={x.tolist()}, t={t}")
+
+
+def solve_with_proposal(game: Game, x: np.ndarray, k0: int, samples: int, opts: EngineOptions, key,
+                        proposal) -> Solution:
+    """The estimate at ``(x, t0 + k0 Δ)`` from ``samples`` paths drawn under ``proposal``.
+
+    Called by :func:`saddlepath.solve` with ``proposal=``.  The returned
+    :class:`~saddlepath.Solution`'s ``ess`` and standard errors are those of the
+    importance weights ``exp(−S/λ) dP/dQ``.  If the ESS is below the proposal's
+    ``min_ess`` the proposal counts as degenerate: with ``fallback`` (the
+    default) the plain estimator (same key: what ``solve`` gives without a
+    proposal) is returned instead, and ``warnings`` says so."""
+    import time
+
+    prop = as_proposal(proposal)
+    x = np.asarray(x, float)
+    t = float(game.t0 + k0 * game.dt)
+    seq = prop.sequence(game, k0)
+    fb = prop.feedback
+    if fb is not None:
+        _check_feedback(game, fb, x, t)
+    t_start = time.perf_counter()
+    est = get_estimator(game, 1, int(samples), opts, proposal=True, feedback=fb)
+    dt_ = dtype_of(opts.dtype)
+    res = est(jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key,
+              jnp.asarray(seq[None], dt_))
+    res = jax.device_get(res)
+    ess = float(res["ess"][0])
+    min_ess = float(prop.min_ess)
+    if not (np.isfinite(ess) and ess >= min_ess):
+        note = (f"importance sampling: the proposal degenerated (effective sample size {ess:.1f} of {samples}, "
+                f"below {min_ess:g})")
+        if prop.fallback:
+            plain = get_estimator(game, 1, int(samples), opts)
+            pres = jax.device_get(plain(jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key))
+            sol = solution_from(pres, 0, game, plain, x, t)
+            sol.warnings.insert(0, note + f"; fell back to the plain estimator (ESS {sol.ess:.1f})")
+            sol.seconds = time.perf_counter() - t_start
+            return sol
+        sol = solution_from(res, 0, game, est, x, t)
+        sol.warnings.insert(0, note + "; the estimate below uses it anyway (fallback=False)")
+        sol.seconds = time.perf_counter() - t_start
+        return sol
+    sol = solution_from(res, 0, game, est, x, t)
+    sol.seconds = time.perf_counter() - t_start
+    return sol
+
+
+# ======================================================= path moments kernel
+def _gain_u(game: Game, sqrt_dt: float):
+    """``A_u(x, t)`` with ``u* = A_u m`` (as in the estimator)."""
+    Ru_inv = np.linalg.inv(game.R_u_matrix)
+
+    def gain(x, t):
+        Sg = game.Sigma_at(x, t)
+        Mp = jnp.linalg.pinv(game.M_at(x, t))
+        return jnp.asarray(Ru_inv, x.dtype) @ game.G_u_at(x, t).T @ Mp @ Sg / sqrt_dt
+
+    return gain
+
+
+class _Kernel:
+    """Compiled replay of a batch's sample paths for warm starts and diagnostics.
+
+    ``weights(x, k0, run_ids, active, key, alpha)`` reruns the engine on exactly
+    the paths an :class:`~saddlepath.estimator.Estimator` with the same
+    arguments draws (same ids, key, alpha) and returns their per-path
+    log-weights and log likelihood ratios; ``moments(...)`` takes those, keeps
+    the ``top`` heaviest paths of each run and replays them step by step,
+    returning the weighted noise sums of the alive paths at every step and the
+    diagnostics."""
+
+    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, top: int):
+        self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
+        dt_ = dtype_of(opts.dtype)
+        self.dtype = dt_
+        ndev = device_count(opts)
+        P = runs * samples
+        P_pad = -(-P // ndev) * ndev
+        K = int(min(top, samples))
+        self.top = K
+        rollout = build_rollout(game, P_pad, opts, proposal=True)
+        lam = float(game.lam)
+        N, n, kdim = game.steps, game.n, game.k
+        t0, dt = float(game.t0), float(game.dt)
+        sqrt_dt = float(np.sqrt(dt))
+        eta = float(game.eta)
+        sdf = game.safe_set.signed_distance
+        use_bridge = opts.bridge and not game.bridge_is_trivial()
+        gain = _gain_u(game, sqrt_dt)
+        R, S = runs, samples
+
+        def ids_of(run_ids):
+            return (run_ids.astype(jnp.uint32)[:, None] * jnp.uint32(S)
+                    + jnp.arange(S, dtype=jnp.uint32)[None, :])
+
+        def weights(x, k0, run_ids, active, key, alpha):
+            x = x.astype(dt_)
+            xs = jnp.repeat(x, S, axis=0)
+            ids = ids_of(run_ids).reshape(-1)
+            valid = jnp.repeat(active, S)
+            group = jnp.repeat(jnp.arange(R, dtype=jnp.int32), S)
+            pad = P_pad - P
+            if pad:
+                xs = jnp.concatenate([xs, jnp.repeat(xs[:1], pad, axis=0)])
+                ids = jnp.concatenate([ids, jnp.zeros(pad, jnp.uint32)])
+                valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
+                group = jnp.concatenate([group, jnp.zeros(pad, jnp.int32)])
+            o = rollout(xs, valid, ids, k0, key, alpha.astype(dt_), group)
+            ok = (valid & o.finite)[:P].reshape(R, S)
+            logw = jnp.where(ok, -o.cost[:P].reshape(R, S) / lam + o.log_lr[:P].reshape(R, S), -jnp.inf)
+            return logw, o.log_lr[:P].reshape(R, S)
+
+        f1, V1, psi1, Sg1 = game.drift, game.state_cost, game.terminal_cost, game.Sigma_at
+        sdf_vg = jax.value_and_grad(sdf)
+
+        def moments(logw, log_lr, x, k0, run_ids, active, key, alpha):
+            x = x.astype(dt_)
+            alpha = alpha.astype(dt_)
+            k0 = jnp.asarray(k0, jnp.int32)
+            t = jnp.asarray(t0, dt_) + k0.astype(dt_) * jnp.asarray(dt, dt_)
+            ids = ids_of(run_ids)
+            lse = jax.nn.logsumexp(logw, axis=1)  # (R,)
+            has = jnp.isfinite(lse) & active
+            lse_safe = jnp.where(has, lse, 0.0)
+            p = jnp.where(has[:, None], jnp.exp(logw - lse_safe[:, None]), 0.0)  # (R, S)
+            # --- diagnostics of the whole sample: the IS estimate and, from the same
+            # samples, what the plain estimator's ESS and stderr would be
+            a0 = alpha[:, jnp.minimum(k0, N - 1)]
+            eps0 = sprandom.normals(key, ids.reshape(-1), k0, kdim, dt_).reshape(R, S, kdim) + a0[:, None, :] * sqrt_dt
+            m = jnp.einsum("rs,rsk->rk", p, eps0)
+            d = eps0 - m[:, None, :]
+            cov = jnp.einsum("rs,rsk,rsj->rkj", p * p, d, d)
+            lq = 2.0 * logw - log_lr - 2.0 * lse_safe[:, None]  # plain-weight² ratio, see WarmStart docs
+            q = jnp.where(has[:, None] & jnp.isfinite(logw), jnp.exp(lq), 0.0)
+            cov_p = jnp.einsum("rs,rsk,rsj->rkj", q, d, d)
+            A = jax.vmap(gain, in_axes=(0, None))(x, t)  # (R, m, k)
+            u_se = jnp.sqrt(jnp.maximum(jnp.einsum("rck,rkj,rcj->rc", A, cov, A), 0.0))
+            u_se_p = jnp.sqrt(jnp.maximum(jnp.einsum("rck,rkj,rcj->rc", A, cov_p, A), 0.0))
+            ess = 1.0 / jnp.maximum(jnp.sum(p * p, axis=1), 1e-30)
+            ess_p = 1.0 / jnp.maximum(jnp.sum(q, axis=1), 1e-30)
+            # --- the heaviest paths, replayed step by step
+            vals, idx = lax.top_k(logw, K)  # (R, K)
+            lse_top = jax.nn.logsumexp(vals, axis=1)
+            coverage = jnp.where(has, jnp.exp(lse_top - lse_safe), 0.0)
+            pk = jnp.where(has[:, None], jnp.exp(vals - jnp.where(has, lse_top, 0.0)[:, None]), 0.0)
+            pk = jnp.where(jnp.isfinite(vals), pk, 0.0).reshape(-1)  # (R*K,)
+            tid = jnp.take_along_axis(ids, idx, axis=1).reshape(-1)
+            grp = jnp.repeat(jnp.arange(R, dtype=jnp.int32), K)
+            xs = jnp.repeat(x, K, axis=0)
+            m0, g0 = jax.vmap(sdf_vg)(xs)
+            alive = (pk > 0) & (m0 > 0)
+
+            def one(xk, live, mk, gk, a, eps, u, tk):
+                Sg = Sg1(xk, tk)
+                xn = xk + f1(xk, tk) * dt + Sg @ eps * sqrt_dt + Sg @ a * dt
+                dlr = -jnp.dot(a, eps) * sqrt_dt - 0.5 * jnp.dot(a, a) * dt
+                m1, g1 = sdf_vg(xn)
+                out = ~(m1 > 0)
+                if use_bridge:
+                    sd = jnp.sum((Sg.T @ gk) ** 2)
+                    expo = -2.0 * jnp.maximum(mk, 0.0) * jnp.maximum(m1, 0.0) / jnp.maximum(sd * dt, 1e-30)
+                    out = out | (u < jnp.where(sd > 0, jnp.exp(expo), 0.0))
+                return (jnp.where(live, xn, xk), live & ~out, jnp.where(live, m1, mk), jnp.where(live, g1, gk),
+                        jnp.where(live, V1(xk, tk) * dt, 0.0), jnp.where(live, dlr, 0.0))
+
+            one_v = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
+
+            def cond(c):
+                return (c["k"] < N) & jnp.any(c["alive"])
+
+            def body(c):
+                k = c["k"]
+                tk = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
+                eps = sprandom.normals(key, tid, k, kdim, dt_)
+                u = sprandom.uniforms(key, tid, k, 0, dt_) if use_bridge else jnp.zeros(tid.shape, dt_)
+                a = alpha[grp, jnp.minimum(k, N - 1)]
+                live = c["alive"]
+                xn, alive, mk, gk, dv, dlr = one_v(c["x"], live, c["m"], c["g"], a, eps, u, tk)
+                wl = jnp.where(live, pk, 0.0).reshape(R, K)
+                new = dict(c)
+                new.update(x=xn, alive=alive, m=mk, g=gk, srun=c["srun"] + dv, lr=c["lr"] + dlr, k=k + 1)
+                new["num"] = c["num"].at[:, k].set(jnp.einsum("rq,rqk->rk", wl, eps.reshape(R, K, kdim)))
+                new["den"] = c["den"].at[:, k].set(jnp.sum(wl, axis=1))
+                new["sq"] = c["sq"].at[:, k].set(jnp.sum(wl * wl, axis=1))
+                return new
+
+            c0 = dict(k=k0, x=xs, alive=alive, m=m0, g=g0, srun=jnp.zeros(R * K, dt_), lr=jnp.zeros(R * K, dt_),
+                      num=jnp.zeros((R, N, kdim), dt_), den=jnp.zeros((R, N), dt_), sq=jnp.zeros((R, N), dt_))
+            c = lax.while_loop(cond, body, c0)
+            term = jnp.where(c["alive"], jax.vmap(psi1)(c["x"]), jnp.asarray(eta, dt_))
+            logw_re = -(c["srun"] + term) / lam + c["lr"]
+            # replay check: the replayed heavy paths must reproduce the engine's log-weights
+            dl = jnp.abs(logw_re - vals.reshape(-1))
+            mism = jnp.max(jnp.where(pk > 1e-6, dl, 0.0).reshape(R, K), axis=1)
+            diag = dict(ess=ess, ess_plain=ess_p, u_se=u_se, u_se_plain=u_se_p, m=m, coverage=coverage,
+                        replay_mismatch=mism)
+            return c["num"], c["den"], c["sq"], diag
+
+        self.weights = jax.jit(weights)
+        self.moments = jax.jit(moments)
+
+
+_KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, top: int) -> _Kernel:
+    per_game = _KERNELS.setdefault(game, {})
+    key = (runs, samples, opts, int(min(top, samples)))
+    if key not in per_game:
+        per_game[key] = _Kernel(game, runs, samples, opts, top)
+    return per_game[key]
+
+
+def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: int,
+                 opts: EngineOptions = EngineOptions(), top: int = 1024) -> dict:
+    """Weighted noise moments and diagnostics of one batch (what :class:`WarmStart` uses).
+
+    Arguments as for an :class:`~saddlepath.estimator.Estimator` call (``x (R, n)``,
+    ``run_ids (R,)``, ``active (R,)``, ``alpha (R, N, k)``); the paths are the
+    same.  Returns numpy arrays: ``num (R, N, k)`` = Σ_i p_i 1{alive_i,k} ε_{i,k},
+    ``den (R, N)`` = Σ_i p_i 1{alive_i,k}, ``sq (R, N)`` = Σ_i p_i² 1{alive_i,k}
+    (over the ``top`` heaviest paths, weights renormalised over them) and the
+    diagnostics ``ess``, ``ess_plain``, ``u_se``, ``u_se_plain``, ``m``,
+    ``coverage`` (weight share of the replayed paths), ``replay_mismatch``."""
+    x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
+    R = x.shape[0]
+    ker = _kernel(game, R, int(samples), opts, top)
+    dt_ = ker.dtype
+    args = (x, jnp.int32(k0), jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active, bool), jnp.uint32(key),
+            jnp.asarray(alpha, dt_))
+    logw, lr = ker.weights(*args)
+    num, den, sq, diag = ker.moments(logw, lr, *args)
+    out = jax.device_get(dict(num=num, den=den, sq=sq, **diag))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+# ============================================================== warm start
+@dataclass
+class WarmState:
+    """State of a :class:`WarmStart`: one open-loop proposal per closed-loop run.
+
+    ``alpha`` has shape ``(R, N, k)`` and is indexed by *absolute* step
+    (``alpha[r, k]`` acts on the step from ``t0 + kΔ``), the layout an
+    :class:`~saddlepath.estimator.Estimator` built with ``proposal=True`` takes.
+    ``k`` is the next decision's step index.  ``history`` holds one diagnostics
+    dict per update (see :meth:`WarmStart.update`)."""
+
+    game: Game
+    runs: int
+    samples: int
+    opts: EngineOptions
+    alpha: np.ndarray
+    k: int = 0
+    unaware: bool = False
+    history: list = field(default_factory=list)
+
+    def proposal(self, run: int = 0, **kw) -> OpenLoop:
+        """Run ``run``'s sequence as an :class:`OpenLoop` (absolute-indexed) for :func:`saddlepath.solve`."""
+        return OpenLoop(np.array(self.alpha[run]), start=0, **kw)
+
+
+class WarmStart:
+    """Open-loop proposals carried from decision to decision (iterative path integral).
+
+    Parameters
+    ----------
+    iterations: refinement iterations at each decision's state before the
+        estimate (each one more rollout of ``refine_samples`` paths; 0 = none).
+    refine_samples: paths per refinement iteration (default: the decision's ``samples``).
+    step: step size ``β ∈ (0, 1]`` of the update ``α ← α + β (α_CE − α)``.
+    smooth: half-width (steps) of a moving window over which the weighted noise
+        sums are pooled before normalising (0 = per step); trades noise for bias.
+    top: heaviest paths per run replayed for the update (their weight share is
+        reported as ``coverage``).
+    min_ess: a run whose proposal ESS falls below this is degenerate: in
+        :meth:`decide` its estimate is recomputed with the plain estimator and
+        its sequence restarts from the plain samples.
+    max_alpha: entries are clipped to ``[-max_alpha, max_alpha]`` (guards against runaway updates).
+
+    Closed loop (``R`` runs)::
+
+        warm = WarmStart(iterations=0)
+        state = warm.init(game, R, samples, opts)
+        for k in range(k_start, N):
+            res, state = warm.decide(state, x, k, run_ids, active, key)   # estimator dict, per run
+            ... apply res["u"], res["v"]; x = next states; active = still running ...
+
+    or, by hand, with ``est = get_estimator(game, R, samples, opts, proposal=True)``::
+
+        state = warm.refine(state, x, k, run_ids, active, key_refine)   # optional
+        res = est(x, k, run_ids, active, key, warm.alpha(state))
+        state = warm.update(state, x, k, run_ids, active, key)           # same key: same paths as res
+        state = warm.shift(state)
+    """
+
+    def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 1.0, smooth: int = 0,
+                 top: int = 1024, shrink: float = 0.0, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3):
+        if not 0 < step <= 1:
+            raise ValueError(f"step must be in (0, 1], got {step}")
+        if int(iterations) < 0 or int(smooth) < 0 or int(top) < 1:
+            raise ValueError("iterations and smooth must be >= 0 and top >= 1")
+        self.iterations = int(iterations)
+        self.refine_samples = refine_samples
+        self.step = float(step)
+        self.smooth = int(smooth)
+        self.top = int(top)
+        self.shrink = float(shrink)
+        self.min_ess = float(min_ess)
+        self.max_alpha = float(max_alpha)
+
+    # ------------------------------------------------------------ state
+    def init(self, game: Game, runs: int, samples: int = 10_000, opts: EngineOptions = EngineOptions(),
+             k0: int = 0, alpha=None, unaware: bool = False) -> WarmState:
+        """A fresh state for ``runs`` runs: zero proposals (the plain estimator) unless ``alpha`` is given
+        (``(N, k)`` for all runs or ``(R, N, k)``, absolute-indexed)."""
+        N, k = game.steps, game.k
+        a = np.zeros((runs, N, k))
+        if alpha is not None:
+            a[:] = np.asarray(alpha, float)
+        return WarmState(game=game, runs=int(runs), samples=int(samples), opts=opts, alpha=a, k=int(k0),
+                         unaware=bool(unaware))
+
+    def alpha(self, state: WarmState) -> jax.Array:
+        """The proposals for the estimator call, ``(R, N, k)`` absolute-indexed, in the engine's dtype."""
+        return jnp.asarray(state.alpha, dtype_of(state.opts.dtype))
+
+    def shift(self, state: WarmState) -> WarmState:
+        """Advance to the next decision: the step just decided is in the past (its row is zeroed)."""
+        a = state.alpha.copy()
+        if state.k < a.shape[1]:
+            a[:, : state.k + 1] = 0.0
+        return dataclasses.replace(state, alpha=a, k=state.k + 1)
+
+    # ------------------------------------------------------------ update
+    def _apply(self, state: WarmState, mom: dict, k0: int, active) -> np.ndarray:
+        num, den, sq = mom["num"].astype(float), mom["den"].astype(float), mom["sq"].astype(float)
+        # effective number of alive heavy paths at each step (before pooling)
+        ess_k = np.where(sq > 0, den * den / np.where(sq > 0, sq, 1.0), 0.0)
+        if self.smooth:
+            h = self.smooth
+            c_num = np.concatenate([np.zeros_like(num[:, :1]), np.cumsum(num, axis=1)], axis=1)
+            c_den = np.concatenate([np.zeros_like(den[:, :1]), np.cumsum(den, axis=1)], axis=1)
+            N = num.shape[1]
+            lo = np.clip(np.arange(N) - h, 0, N)
+            hi = np.clip(np.arange(N) + h + 1, 0, N)
+            num = c_num[:, hi] - c_num[:, lo]
+            den = c_den[:, hi] - c_den[:, lo]
+            alive_now = mom["den"] > 0  # pool only onto steps that some heavy path reached
+        else:
+            alive_now = den > 0
+        ok = alive_now & (den > 1e-12) & np.asarray(active, bool)[:, None]
+        ok[:, :k0] = False
+        inc = np.where(ok[..., None], num / np.where(ok, den, 1.0)[..., None], 0.0) / np.sqrt(state.game.dt)
+        if self.shrink:
+            inc = inc * (ess_k / (ess_k + self.shrink))[..., None]
+        a = state.alpha + self.step * inc
+        return np.clip(a, -self.max_alpha, self.max_alpha)
+
+    def update(self, state: WarmState, x, k0: int, run_ids, active, key, res: dict | None = None,
+               alpha=None) -> WarmState:
+        """Update every run's sequence from the batch an estimator drew with ``(x, k0, run_ids, active, key,
+        warm.alpha(state))`` (pass the same arguments: the paths are replayed from the counter-based noise).
+
+        ``res`` (the estimator's output, optional) is recorded in the diagnostics.
+        Appends to ``state.history`` a dict with ``k``, ``ess`` (IS), ``ess_plain`` (what the plain
+        estimator's ESS would be, estimated from the same samples), ``u_se``/``u_se_plain`` likewise,
+        ``coverage`` and ``replay_mismatch``."""
+        a_used = state.alpha if alpha is None else np.asarray(alpha, float)
+        mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.top)
+        new_alpha = self._apply(dataclasses.replace(state, alpha=a_used), mom, int(k0), active)
+        entry = dict(k=int(k0), ess=mom["ess"], ess_plain=mom["ess_plain"], u_se=mom["u_se"],
+                     u_se_plain=mom["u_se_plain"], coverage=mom["coverage"], replay_mismatch=mom["replay_mismatch"])
+        if res is not None and "ess" in res:
+            entry["ess_estimator"] = np.asarray(res["ess"])
+        return dataclasses.replace(state, alpha=new_alpha, k=int(k0), history=state.history + [entry])
+
+    def refine(self, state: WarmState, x, k0: int, run_ids, active, key) -> WarmState:
+        """``iterations`` updates at the same ``(x, k0)``, each from fresh paths (keys derived from ``key``).
+
+        Records ``refine_ess`` (one array per iteration) in the next history entry's place: the
+        returned state's ``history`` gains one entry with ``k``, ``refine_ess``, ``refine_ess_plain``."""
+        if not self.iterations:
+            return state
+        samples = int(self.refine_samples or state.samples)
+        essl, essp = [], []
+        a = state.alpha
+        for it in range(self.iterations):
+            kk = sprandom.derive_key(int(key), 0x2EF1, it)
+            mom = path_moments(state.game, x, k0, run_ids, active, kk, a, samples, state.opts, self.top)
+            a = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active)
+            essl.append(mom["ess"])
+            essp.append(mom["ess_plain"])
+        entry = dict(k=int(k0), refine_ess=np.stack(essl), refine_ess_plain=np.stack(essp))
+        return dataclasses.replace(state, alpha=a, history=state.history + [entry])
+
+    # ------------------------------------------------------------ one decision
+    def decide(self, state: WarmState, x, k0: int, run_ids, active, key) -> tuple[dict, WarmState]:
+        """One closed-loop decision for all runs: refine (if ``iterations``), estimate with the warm-started
+        proposals, fall back to the plain estimator for degenerate runs, update, shift.
+
+        Returns ``(res, state)``: ``res`` is the estimator's per-run dict (``u``, ``v``, ``ess``, … as from
+        :class:`~saddlepath.estimator.Estimator`) plus ``fallback (R,) bool``; ``state`` is ready for
+        the decision at ``k0 + 1``."""
+        game, R = state.game, state.runs
+        x = jnp.asarray(np.asarray(x, float), dtype_of(state.opts.dtype))
+        run_ids = jnp.asarray(run_ids, jnp.uint32)
+        active_np = np.asarray(active, bool)
+        active = jnp.asarray(active_np)
+        state = self.refine(state, x, k0, run_ids, active, key)
+        est = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware, proposal=True)
+        res = jax.device_get(est(x, k0, run_ids, active, key, self.alpha(state)))
+        bad = active_np & ~(np.asarray(res["ess"]) >= self.min_ess)
+        a_used = state.alpha
+        if bad.any():
+            plain = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware)
+            pres = jax.device_get(plain(x, k0, run_ids, jnp.asarray(bad), key))
+            res = {kk: np.where(bad.reshape((-1,) + (1,) * (np.ndim(v) - 1)), pres[kk], v) for kk, v in res.items()}
+            a_used = state.alpha.copy()
+            a_used[bad] = 0.0  # the plain paths are the zero proposal's: restart those runs from them
+        res = dict(res)
+        res["fallback"] = bad
+        state = self.update(state, x, k0, run_ids, active, key, res=res, alpha=a_used)
+        state.history[-1]["fallback"] = bad
+        return res, self.shift(state)

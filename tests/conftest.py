@@ -1,0 +1,36 @@
+"""Shared fixtures.
+
+The estimator cache is keyed on the :class:`~saddlepath.Game` *object*, so the
+example games are built once per session: every test that solves the same game
+with the same sample count reuses one compiled estimator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import saddlepath as sp
+
+#: the paper's start states
+UNICYCLE_X0 = np.array([-0.4, -0.4, 0.0, 0.0])
+PURSUIT_X0 = np.array([0.3, 0.3])
+
+
+@pytest.fixture(scope="session")
+def unicycle_game():
+    """``unicycle(gamma2)``, built once per ``gamma2`` per session."""
+    cache: dict[float, sp.Game] = {}
+
+    def get(gamma2: float = 2.0) -> sp.Game:
+        if gamma2 not in cache:
+            cache[gamma2] = sp.examples.unicycle(gamma2=gamma2)
+        return cache[gamma2]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def pursuit_game():
+    """The paper's pursuit-evasion game (r_v^2 = 2, relative sigma^2 = 0.2)."""
+    return sp.examples.pursuit_evasion()

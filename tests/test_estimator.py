@@ -1,0 +1,421 @@
+"""The path-integral estimator against exact references (SPEC §3, §5).
+
+Monte Carlo checks use fixed seeds and a tolerance of 4 standard errors, the
+standard error being the estimator's own (``*_stderr``) or, for exit
+fractions, the binomial one at the exact probability.  A 4-sigma check fails by
+chance with probability 6e-5, so the suite's false-alarm rate is negligible;
+each reference below is exact (closed form or quadrature), and where the
+estimator's finite-Δ target could differ from the continuum formula the test
+computes that target and shows the difference is far below the tolerance.
+
+References (1-D Brownian motion ``dx = μ dt + σ dw`` from ``x``, safe set
+``x < b``, remaining horizon ``τ``, ``a = b − x``):
+
+* first passage, μ = 0 (reflection principle):  ``P = 2 Φ(−a / (σ√τ))``;
+* first passage, μ ≠ 0:  ``P = Φ((−a + μτ)/(σ√τ)) + exp(2μa/σ²) Φ((−a − μτ)/(σ√τ))``;
+* with ``V = ψ = 0`` the path cost is η on exit and 0 otherwise, so
+  ``ξ = 1 − P (1 − e^{−η/λ})`` and, differentiating the reflection formula,
+  ``∂ξ/∂x = −(1 − e^{−η/λ}) · 2 φ(a/(σ√τ)) / (σ√τ)``;
+* ``J = −λ log ξ``;  ``u* = −R_u⁻¹ G_uᵀ ∂J = λ R_u⁻¹ G_uᵀ ∂ξ/ξ``, and the adversary's
+  ``v* = +R_v⁻¹ G_vᵀ ∂J`` (it maximizes), so in 1-D with ``G_u = G_v = 1``,
+  ``R_u = 1``, ``R_v = γ²``:  ``u* = λ ξ'/ξ``, ``v* = −u*/γ²``, ``λ = σ²/(1 − 1/γ²)``
+  (``λ = σ²`` without the adversary).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import PURSUIT_X0, UNICYCLE_X0
+from scipy.integrate import quad
+from scipy.stats import norm
+
+import saddlepath as sp
+from saddlepath.estimator import DEGENERATE_ESS, trace_count
+from saddlepath.sets import Box, Everywhere, HalfSpace
+
+K = 4.0  # tolerance in standard errors
+
+
+# ----------------------------------------------------------------- references
+def p_exit_halfline(a, sigma, tau, mu=0.0):
+    """P(max_{s<=tau} (mu s + sigma W_s) >= a), a > 0."""
+    s = sigma * np.sqrt(tau)
+    if mu == 0.0:
+        return 2.0 * norm.cdf(-a / s)
+    return norm.cdf((-a + mu * tau) / s) + np.exp(2.0 * mu * a / sigma ** 2) * norm.cdf((-a - mu * tau) / s)
+
+
+def p_exit_interval(x, lo, hi, sigma, tau, terms=400):
+    """P(driftless BM from x leaves (lo, hi) before tau), eigenfunction series."""
+    L, y = hi - lo, x - lo
+    n = np.arange(1, terms + 1)
+    surv = np.sum(2.0 / (n * np.pi) * (1 - (-1.0) ** n) * np.sin(n * np.pi * y / L)
+                  * np.exp(-(n * np.pi) ** 2 * sigma ** 2 * tau / (2 * L ** 2)))
+    return 1.0 - surv
+
+
+def halfline_xi(a, sigma, tau, lam, eta):
+    """Exact ξ and ξ'(x) for V = ψ = 0, safe set x < b, a = b − x."""
+    c = 1.0 - np.exp(-eta / lam)
+    s = sigma * np.sqrt(tau)
+    xi = 1.0 - c * p_exit_halfline(a, sigma, tau)
+    dxi = -c * 2.0 * norm.pdf(a / s) / s
+    return xi, dxi
+
+
+def halfline_u_target_at_dt(a, sigma, tau, lam, eta, dt):
+    """What ``u = λ/σ · m/√Δ`` estimates at a finite step Δ (1-D, M folded into λ).
+
+    ``m → E[w ε⁰]/E[w]`` with ``E[w | ε⁰]`` exact: after the first step to
+    ``x₁ = x + σ√Δ ε⁰`` the path has exited with the Brownian-bridge probability
+    ``exp(−2 a (b − x₁)/(σ²Δ))`` (exact for Brownian motion and a half-line) or
+    exits later with ``P(b − x₁, τ − Δ)``.  One-dimensional quadrature."""
+    c = 1.0 - np.exp(-eta / lam)
+    sd = sigma * np.sqrt(dt)
+
+    def q(e):  # P(exit before tau | eps0 = e)
+        a1 = a - sd * e
+        if a1 <= 0:
+            return 1.0
+        pb = np.exp(-2.0 * a * a1 / (sigma ** 2 * dt))
+        return pb + (1 - pb) * p_exit_halfline(a1, sigma, tau - dt)
+
+    kink = [a / sd]
+    Ew = quad(lambda e: norm.pdf(e) * (1 - c * q(e)), -12, 12, points=kink, limit=400)[0]
+    Ewe = quad(lambda e: e * norm.pdf(e) * (1 - c * q(e)), -12, 12, points=kink, limit=400)[0]
+    return lam / sigma * Ewe / Ew / np.sqrt(dt)
+
+
+def halfline_game(sigma, b, eta, T, dt, mu=0.0, gamma2=None):
+    kw = dict(safe_set=HalfSpace([1.0], b), G_u=[[1.0]], Sigma=[[sigma]], R_u=1.0, eta=eta, T=T, dt=dt)
+    if mu:
+        kw["f"] = lambda x, t: jnp.full_like(x, mu)
+    if gamma2 is not None:
+        kw.update(G_v=[[1.0]], R_v=gamma2)
+    return sp.Game(**kw)
+
+
+def binomial_se(p, n):
+    return np.sqrt(p * (1 - p) / n)
+
+
+# ------------------------------------------ (a) exit probability, bridge
+N_EXIT = 20_000
+
+
+@pytest.fixture(scope="module")
+def coarse_bm():
+    """σ = 1, exit at x = 1 from x = 0, τ = 1 in ten steps of Δ = 0.1."""
+    return halfline_game(sigma=1.0, b=1.0, eta=1.0, T=1.0, dt=0.1)
+
+
+def test_bridge_exit_fraction_exact_at_coarse_dt(coarse_bm):
+    p = p_exit_halfline(1.0, 1.0, 1.0)  # 0.3173
+    sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, bridge=True, compaction=False)
+    se = binomial_se(p, N_EXIT)
+    assert abs(sol.exit_fraction - p) < K * se, (sol.exit_fraction, p, (sol.exit_fraction - p) / se)
+
+
+def test_grid_check_without_bridge_is_biased_low(coarse_bm):
+    p = p_exit_halfline(1.0, 1.0, 1.0)
+    sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, bridge=False, compaction=False)
+    z = (sol.exit_fraction - p) / binomial_se(p, N_EXIT)
+    # discrete monitoring misses the excursions between grid points: about -23 standard errors here
+    # (the continuity correction predicts P ~ 2 Phi(-(1 + 0.5826 sqrt(0.1))) = 0.236)
+    assert z < -15, z
+    assert sol.exit_fraction == pytest.approx(2 * norm.cdf(-(1 + 0.5826 * np.sqrt(0.1))), abs=K * binomial_se(0.236, N_EXIT))
+
+
+@pytest.mark.parametrize("mu", [0.5, -0.5])
+def test_bridge_exit_fraction_with_drift(mu):
+    # conditional on its end points, Brownian motion with constant drift is the driftless bridge,
+    # and Euler-Maruyama is exact for constant coefficients: the estimate is unbiased at any dt
+    g = halfline_game(sigma=1.0, b=1.0, eta=1.0, T=1.0, dt=0.1, mu=mu)
+    p = p_exit_halfline(1.0, 1.0, 1.0, mu=mu)  # 0.490 (mu = 0.5), 0.180 (mu = -0.5)
+    sol = sp.solve(g, [0.0], samples=N_EXIT, seed=12, compaction=False)
+    assert abs(sol.exit_fraction - p) < K * binomial_se(p, N_EXIT), (sol.exit_fraction, p)
+
+
+def test_bridge_exit_fraction_interval():
+    # interval (-1, 1) from 0.3: the bridge uses the nearest face's distance; the far face's
+    # crossing probability per step is below exp(-2 * 1 * 1 / 0.1) = 2e-9, negligible
+    g = sp.Game(safe_set=Box([-1.0], [1.0]), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=0.1)
+    p = p_exit_interval(0.3, -1.0, 1.0, 1.0, 1.0)
+    sol = sp.solve(g, [0.3], samples=N_EXIT, seed=13, compaction=False)
+    assert abs(sol.exit_fraction - p) < K * binomial_se(p, N_EXIT), (sol.exit_fraction, p)
+    sol0 = sp.solve(g, [0.3], samples=N_EXIT, seed=13, bridge=False, compaction=False)
+    assert (sol0.exit_fraction - p) / binomial_se(p, N_EXIT) < -15
+
+
+# ----------------------------------------- (b) closed-form ξ, J, u*, v*
+SIG, B, T1, DT = 0.5, 0.4, 1.0, 0.01
+N_XI = 40_000
+
+
+@pytest.fixture(scope="module")
+def bm_agent():
+    """No adversary: λ = σ² = 0.25, η/λ = 4."""
+    return halfline_game(sigma=SIG, b=B, eta=1.0, T=T1, dt=DT)
+
+
+@pytest.fixture(scope="module")
+def bm_game():
+    """With an adversary, γ² = 2: λ = σ²/(1 − 1/γ²) = 0.5, η/λ = 4."""
+    return halfline_game(sigma=SIG, b=B, eta=2.0, T=T1, dt=DT, gamma2=2.0)
+
+
+def check_closed_form(game, x, t, seed):
+    lam = game.lam
+    tau = game.T - t
+    a = B - x
+    xi, dxi = halfline_xi(a, SIG, tau, lam, float(game.eta))
+    u_exact = lam * dxi / xi
+    sol = sp.solve(game, [x], t=t, samples=N_XI, seed=seed, compaction=False)
+    assert sol.lam == lam
+    assert abs(sol.xi - xi) < K * sol.xi_stderr, (sol.xi, xi, sol.xi_stderr)
+    assert abs(sol.value - (-lam * np.log(xi))) < K * sol.value_stderr
+    # the finite-dt target of the gradient estimator (quadrature) equals the continuum u*: for
+    # Brownian motion E[xi'(x + sigma sqrt(dt) eps, tau - dt)] = xi'(x, tau), so only first steps that
+    # reach the boundary (a / (sigma sqrt(dt)) >= 4 here) contribute a bias
+    bias = halfline_u_target_at_dt(a, SIG, tau, lam, float(game.eta), DT) - u_exact
+    assert abs(bias) < 0.01 * sol.u_stderr[0]
+    assert abs(sol.u[0] - u_exact) < K * sol.u_stderr[0], (sol.u, u_exact, sol.u_stderr)
+    assert abs(u_exact) > 8 * sol.u_stderr[0]  # the check has power: u* is far from zero
+    return sol, u_exact
+
+
+@pytest.mark.parametrize("x, t", [(0.0, 0.0), (0.0, 0.5), (-0.15, 0.0), (0.2, 0.8)])
+def test_single_agent_closed_form(bm_agent, x, t):
+    assert bm_agent.lam == pytest.approx(SIG ** 2, rel=1e-9)
+    sol, _ = check_closed_form(bm_agent, x, t, seed=21)
+    assert sol.v.shape == (0,) and sol.v_stderr.shape == (0,)
+
+
+@pytest.mark.parametrize("x, t", [(0.0, 0.0), (0.0, 0.5), (0.2, 0.8)])
+def test_game_closed_form_with_adversary(bm_game, x, t):
+    g2 = 2.0
+    assert bm_game.lam == pytest.approx(SIG ** 2 / (1 - 1 / g2), rel=1e-9)
+    sol, u_exact = check_closed_form(bm_game, x, t, seed=22)
+    v_exact = -u_exact / g2
+    assert abs(sol.v[0] - v_exact) < K * sol.v_stderr[0], (sol.v, v_exact, sol.v_stderr)
+    # same samples: v* = -u*/gamma^2 exactly
+    np.testing.assert_allclose(sol.v, -sol.u / g2, rtol=1e-5)
+    np.testing.assert_allclose(sol.v_stderr, sol.u_stderr / g2, rtol=1e-5)
+    assert sol.u[0] < 0 < sol.v[0]  # the agent backs away from the boundary at b, the adversary pushes
+
+
+def test_reported_stderrs_match_seed_to_seed_spread(bm_game):
+    """The stderrs are honest: over R seeds the spread of the estimates matches the reported stderr.
+
+    The sample sd over R = 100 runs has relative sd 1/sqrt(2(R-1)) = 0.071; the band is 4 of those."""
+    R, n = 100, 1000
+    sols = [sp.solve(bm_game, [0.0], samples=n, seed=1000 + r, compaction=False) for r in range(R)]
+    band = K / np.sqrt(2 * (R - 1))
+    for field, se_field in [("xi", "xi_stderr"), ("value", "value_stderr"), ("u", "u_stderr")]:
+        est = np.array([np.atleast_1d(getattr(s, field))[0] for s in sols])
+        se = np.array([np.atleast_1d(getattr(s, se_field))[0] for s in sols])
+        ratio = est.std(ddof=1) / np.sqrt(np.mean(se ** 2))
+        assert abs(ratio - 1) < band, (field, ratio)
+    # and the estimates centre on the exact values (the mean of R runs has stderr sd/sqrt(R))
+    xi, dxi = halfline_xi(B, SIG, T1, bm_game.lam, float(bm_game.eta))
+    u = np.array([s.u[0] for s in sols])
+    assert abs(u.mean() - bm_game.lam * dxi / xi) < K * u.std(ddof=1) / np.sqrt(R)
+
+
+# --------------------------------- log-space: weights that underflow exp
+def test_underflowing_weights_exact_tilted_gaussian():
+    """ψ = 200 + x, λ = σ² = 1, no exit: w = e^{−200 − x_T} underflows float32, yet
+    log ξ = −200 − x + τ/2 and, by Gaussian tilting, E[w ε⁰]/E[w] = −σ√Δ/λ exactly, so u* = −1."""
+    g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=0.1,
+                psi=lambda x: 200.0 + x[0])
+    x = 0.3
+    sol = sp.solve(g, [x], samples=N_EXIT, seed=31, compaction=False)
+    rel = sol.value_stderr / sol.lam
+    assert abs(sol.log_xi - (-200.0 - x + 0.5)) < K * rel
+    assert abs(sol.value - (200.0 + x - 0.5)) < K * sol.value_stderr
+    assert abs(sol.u[0] - (-1.0)) < K * sol.u_stderr[0], (sol.u, sol.u_stderr)
+    assert sol.exit_fraction == 0.0
+    assert np.isfinite(sol.log_xi) and sol.ess > 0.1 * N_EXIT
+
+
+def test_equal_weights_give_exact_desirability():
+    # V = psi = 0 and nowhere to exit: every weight is 1, so xi = 1, J = 0, ESS = N exactly
+    g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[0.7]], R_u=1.0, eta=1.0, T=1.0, dt=0.1)
+    sol = sp.solve(g, [0.0], samples=512, seed=32)
+    assert sol.xi == pytest.approx(1.0, abs=1e-6)
+    assert sol.value == pytest.approx(0.0, abs=1e-6)
+    assert sol.xi_stderr == pytest.approx(0.0, abs=1e-6)
+    assert sol.ess == pytest.approx(512, rel=1e-5)
+    # u = sigma m / sqrt(dt) with m the plain mean of the first-step normals; E u = 0
+    assert sol.u[0] == pytest.approx(0.7 * sol.noise_mean[0] / np.sqrt(0.1), rel=1e-5)
+    assert abs(sol.u[0]) < K * sol.u_stderr[0]
+
+
+# ----------------------------------------- (c) unicycle scalar formulas
+N_UNI = 4000
+
+
+@pytest.mark.parametrize("gamma2", [2.0, 7.0])
+def test_unicycle_matches_authors_scalar_formulas(unicycle_game, gamma2):
+    g = unicycle_game(gamma2)
+    sol = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=41, compaction=gamma2 == 2.0)
+    sigma, dt = 0.1, 0.01
+    m = sol.noise_mean
+    assert m.shape == (2,)
+    u_ref = gamma2 / (gamma2 - 1) * sigma * m / np.sqrt(dt)
+    v_ref = -1.0 / (gamma2 - 1) * sigma * m / np.sqrt(dt)
+    np.testing.assert_allclose(sol.u, u_ref, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(sol.v, v_ref, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(sol.v, -sol.u / gamma2, rtol=1e-5, atol=1e-7)
+    assert sol.lam == pytest.approx(sigma ** 2 / (1 - 1 / gamma2), rel=1e-9)
+    # heading 0 points at the target: the agent speeds up, the adversary brakes
+    assert sol.u[0] > K * sol.u_stderr[0]
+    assert sol.v[0] < -K * sol.v_stderr[0]
+    # SPEC §5: almost every uncontrolled path exits; S/lambda is far beyond exp's range
+    assert sol.exit_fraction > 0.95
+    assert sol.log_xi < -30 and np.isfinite(sol.log_xi)
+    assert 1 <= sol.ess <= N_UNI
+
+
+def test_unicycle_bridge_is_trivial(unicycle_game):
+    # the positions carry no noise: the bridge correction is exactly zero
+    g = unicycle_game(2.0)
+    assert g.bridge_is_trivial()
+    a = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=42, bridge=True)
+    b = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=42, bridge=False, compaction=False)
+    np.testing.assert_array_equal(a.u, b.u)
+    assert (a.log_xi, a.exit_fraction, a.ess) == (b.log_xi, b.exit_fraction, b.ess)
+
+
+# ------------------------------------------------ (d) pursuit-evasion
+def test_pursuit_evasion_v_is_u_over_rv2(pursuit_game):
+    g = pursuit_game
+    assert not g.bridge_is_trivial()
+    assert g.lam == pytest.approx(0.4, rel=1e-9)
+    sol = sp.solve(g, PURSUIT_X0, samples=N_UNI, seed=51)
+    np.testing.assert_allclose(sol.v, sol.u / 2.0, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(sol.v_stderr, sol.u_stderr / 2.0, rtol=1e-5, atol=1e-8)
+    # (with eta / lambda = 0.5 the policy is small, |u| ~ 0.3, against a stderr of 0.15 at 4000
+    # samples: no directional claim is made here)
+    assert 0.2 < sol.exit_fraction < 0.6 and sol.ess > 0.5 * N_UNI
+
+
+def test_compaction_does_not_change_results(pursuit_game):
+    """Dropping exited paths from the working set must not change a single number: the noise is a
+    function of (key, path id, step) only.  (The Brownian bridge is active in this game.)  This is
+    why the 1-D tests may use ``compaction=False``, which compiles several times faster."""
+    a = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52)
+    b = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, compaction=False)
+    for fa, fb in zip(_fields(a), _fields(b)):
+        np.testing.assert_array_equal(fa, fb)
+
+
+# --------------------------------------------------- (e) reproducibility
+def _fields(s):
+    return (s.u, s.v, s.xi, s.log_xi, s.value, s.xi_stderr, s.u_stderr, s.ess, s.exit_fraction, s.noise_mean)
+
+
+def test_same_seed_same_result_different_seed_differs(unicycle_game, bm_game):
+    for g, x, kw in [(unicycle_game(2.0), UNICYCLE_X0, dict(samples=N_UNI)),
+                     (bm_game, np.array([0.0]), dict(samples=N_XI, compaction=False))]:
+        a = sp.solve(g, x, seed=7, **kw)
+        b = sp.solve(g, x, seed=7, **kw)
+        c = sp.solve(g, x, seed=8, **kw)
+        for fa, fb in zip(_fields(a), _fields(b)):
+            np.testing.assert_array_equal(fa, fb)
+        assert not np.array_equal(a.noise_mean, c.noise_mean)
+        assert a.log_xi != c.log_xi
+        assert not np.array_equal(a.u, c.u)
+
+
+# ------------------------------------------------------- (f) no recompile
+def test_later_times_states_and_seeds_do_not_recompile(unicycle_game):
+    g = unicycle_game(2.0)
+    sp.solve(g, UNICYCLE_X0, t=0.0, samples=N_UNI, seed=0)
+    before = trace_count()
+    for t, x, seed in [(1.0, UNICYCLE_X0, 0), (5.0, UNICYCLE_X0, 1), (9.99, UNICYCLE_X0, 2),
+                       (0.3, np.array([-0.05, -0.05, 0.1, 0.5]), 3)]:
+        sol = sp.solve(g, x, t=t, samples=N_UNI, seed=seed)
+        assert sol.t == pytest.approx(t)
+        assert np.isfinite(sol.log_xi)
+    assert trace_count() == before
+    # a new game is a new program: that one compiles (the counter works)
+    tiny = sp.Game(safe_set=HalfSpace([1.0], 1.0), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=0.5)
+    sp.solve(tiny, [0.0], samples=8, compaction=False)
+    assert trace_count() == before + 1
+
+
+def test_shrinking_horizon_raises_xi(bm_agent):
+    # fewer remaining steps, fewer exits: the estimate follows the exact P(tau) at each t
+    xs = []
+    for t in (0.0, 0.5, 0.9, 0.99):
+        sol = sp.solve(bm_agent, [0.0], t=t, samples=N_XI, seed=61, compaction=False)
+        p = p_exit_halfline(B, SIG, T1 - t)
+        assert abs(sol.exit_fraction - p) < K * binomial_se(max(p, 1e-12), N_XI) + 1 / N_XI
+        xs.append(sol.xi)
+    assert xs == sorted(xs)
+
+
+# ------------------------------------------------------ (g) degenerate
+def test_degenerate_weights_are_flagged_and_finite():
+    """ψ = 200 + 1000 x² at λ = 1: w ∝ e^{−1000 x_T²} with x_T ~ N(0, 1) puts all weight on the
+    few paths ending nearest 0 (x_T ~ N(0, 0.75): expected ESS/N = sqrt(3001)/1501 = 0.036), and every
+    weight underflows float32.  With 64 samples ESS < 10; with 8192 it is ~300."""
+    g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], G_v=[[1.0]], R_v=4.0, Sigma=[[np.sqrt(0.75)]], R_u=1.0,
+                eta=1.0, T=1.0, dt=0.1, psi=lambda x: 200.0 + 1000.0 * x[0] ** 2)
+    assert g.lam == pytest.approx(1.0, rel=1e-9)
+    few = sp.solve(g, [0.0], samples=64, seed=71)
+    assert few.ess < DEGENERATE_ESS
+    assert few.degenerate
+    assert any("effective sample size" in w for w in few.warnings)
+    for v in (*_fields(few), few.value_stderr, few.v_stderr):
+        assert np.all(np.isfinite(v)), v
+    many = sp.solve(g, [0.0], samples=8192, seed=71, compaction=False)
+    assert not many.degenerate and many.warnings == []
+    assert many.ess > 100
+    # exact: log xi = -200 - 0.5 log(1 + 2000 * sigma^2 * tau) with sigma^2 tau = 0.75
+    exact = -200.0 - 0.5 * np.log(1 + 2000 * 0.75)
+    assert abs(many.log_xi - exact) < K * many.value_stderr / many.lam
+
+
+# ------------------------------------------------------- (h) bad input
+@pytest.mark.parametrize(
+    "x, t, match",
+    [
+        ([1.0], None, "outside the safe set"),  # on the boundary: the set is open
+        ([1.5], None, "outside the safe set"),
+        ([0.0, 0.0], None, r"shape \(1,\)"),
+        (0.0, None, r"shape \(1,\)"),
+        ([[0.0]], None, r"shape \(1,\)"),
+        ([np.nan], None, "not finite"),
+        ([0.0], -0.1, r"outside \[t0, T\)"),
+        ([0.0], 1.0, r"outside \[t0, T\)"),
+        ([0.0], 2.0, r"outside \[t0, T\)"),
+        ([0.0], np.nan, r"outside \[t0, T\)"),
+        ([0.0], 0.05, "not on the time grid"),
+        ([0.0], 0.55, "not on the time grid"),
+    ],
+)
+def test_bad_state_or_time_raises(coarse_bm, x, t, match):
+    with pytest.raises(ValueError, match=match):
+        sp.solve(coarse_bm, x, t=t, samples=16)
+
+
+def test_too_few_samples_raise(coarse_bm):
+    with pytest.raises(ValueError, match="at least 2"):
+        sp.solve(coarse_bm, [0.0], samples=1)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(f=lambda x, t: 1e6 * x ** 3),  # finite at construction, overflows float32 in two steps from x = 1
+        dict(V=lambda x, t: jnp.exp(jnp.exp(10.0 * x[0]))),  # finite near the sampled state, inf at x = 1
+    ],
+)
+def test_blow_up_during_rollout_raises_floating_point_error(kw):
+    g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[0.1]], R_u=1.0, eta=1.0, T=1.0, dt=0.1, **kw)
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        sp.solve(g, [1.0], samples=64)
