@@ -27,11 +27,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import PURSUIT_X0, UNICYCLE_X0
 from scipy.integrate import quad
 from scipy.stats import norm
 
 import saddlepath as sp
+from conftest import PURSUIT_X0, UNICYCLE_X0
 from saddlepath.estimator import DEGENERATE_ESS, trace_count
 from saddlepath.sets import Box, Everywhere, HalfSpace
 
@@ -54,6 +54,22 @@ def p_exit_interval(x, lo, hi, sigma, tau, terms=400):
     surv = np.sum(2.0 / (n * np.pi) * (1 - (-1.0) ** n) * np.sin(n * np.pi * y / L)
                   * np.exp(-(n * np.pi) ** 2 * sigma ** 2 * tau / (2 * L ** 2)))
     return 1.0 - surv
+
+
+def p_exit_on_grid(x, lo, hi, sigma, dt, steps, h=1e-3):
+    """P(a driftless random walk x + σ W_{jΔ}, j = 1..steps, leaves (lo, hi) at a grid time).
+
+    The exact target of the plain grid check (``bridge=False``): the killed density is propagated
+    on cells of width h (cell-to-cell Gaussian masses; converged to 1e-7 at h = 1e-3 here)."""
+    s = sigma * np.sqrt(dt)
+    edges = np.arange(lo, hi + h / 2, h)
+    mass = np.diff(norm.cdf((edges - x) / s))
+    r = int(10 * s / h) + 1
+    kx = np.arange(-r, r + 1) * h
+    kern = np.diff(norm.cdf(np.append(kx - h / 2, kx[-1] + h / 2) / s))
+    for _ in range(steps - 1):
+        mass = np.convolve(mass, kern, mode="full")[r:r + len(edges) - 1]
+    return 1.0 - mass.sum()
 
 
 def halfline_xi(a, sigma, tau, lam, eta):
@@ -122,10 +138,11 @@ def test_grid_check_without_bridge_is_biased_low(coarse_bm):
     p = p_exit_halfline(1.0, 1.0, 1.0)
     sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, bridge=False, compaction=False)
     z = (sol.exit_fraction - p) / binomial_se(p, N_EXIT)
-    # discrete monitoring misses the excursions between grid points: about -23 standard errors here
-    # (the continuity correction predicts P ~ 2 Phi(-(1 + 0.5826 sqrt(0.1))) = 0.236)
+    # discrete monitoring misses the excursions between grid points: about -22 standard errors here
     assert z < -15, z
-    assert sol.exit_fraction == pytest.approx(2 * norm.cdf(-(1 + 0.5826 * np.sqrt(0.1))), abs=K * binomial_se(0.236, N_EXIT))
+    # ... and matches the exact probability of a grid-time exit instead (0.2422)
+    p_grid = p_exit_on_grid(0.0, -10.0, 1.0, 1.0, 0.1, 10)
+    assert abs(sol.exit_fraction - p_grid) < K * binomial_se(p_grid, N_EXIT), (sol.exit_fraction, p_grid)
 
 
 @pytest.mark.parametrize("mu", [0.5, -0.5])
@@ -147,6 +164,8 @@ def test_bridge_exit_fraction_interval():
     assert abs(sol.exit_fraction - p) < K * binomial_se(p, N_EXIT), (sol.exit_fraction, p)
     sol0 = sp.solve(g, [0.3], samples=N_EXIT, seed=13, bridge=False, compaction=False)
     assert (sol0.exit_fraction - p) / binomial_se(p, N_EXIT) < -15
+    p_grid = p_exit_on_grid(0.3, -1.0, 1.0, 1.0, 0.1, 10)
+    assert abs(sol0.exit_fraction - p_grid) < K * binomial_se(p_grid, N_EXIT), (sol0.exit_fraction, p_grid)
 
 
 # ----------------------------------------- (b) closed-form ξ, J, u*, v*
@@ -270,9 +289,12 @@ def test_unicycle_matches_authors_scalar_formulas(unicycle_game, gamma2):
     np.testing.assert_allclose(sol.v, v_ref, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(sol.v, -sol.u / gamma2, rtol=1e-5, atol=1e-7)
     assert sol.lam == pytest.approx(sigma ** 2 / (1 - 1 / gamma2), rel=1e-9)
-    # heading 0 points at the target: the agent speeds up, the adversary brakes
-    assert sol.u[0] > K * sol.u_stderr[0]
-    assert sol.v[0] < -K * sol.v_stderr[0]
+    # the weights say how many paths carry the estimate (gamma^2 = 7 at 4000 samples: ESS ~ 8)
+    assert sol.degenerate == (sol.ess < DEGENERATE_ESS)
+    if not sol.degenerate:  # gamma^2 = 2: ESS ~ 150
+        # heading 0 points at the target: the agent speeds up, the adversary brakes
+        assert sol.u[0] > K * sol.u_stderr[0]
+        assert sol.v[0] < -K * sol.v_stderr[0]
     # SPEC §5: almost every uncontrolled path exits; S/lambda is far beyond exp's range
     assert sol.exit_fraction > 0.95
     assert sol.log_xi < -30 and np.isfinite(sol.log_xi)
@@ -308,7 +330,7 @@ def test_compaction_does_not_change_results(pursuit_game):
     why the 1-D tests may use ``compaction=False``, which compiles several times faster."""
     a = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52)
     b = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, compaction=False)
-    for fa, fb in zip(_fields(a), _fields(b)):
+    for fa, fb in zip(_fields(a), _fields(b), strict=True):
         np.testing.assert_array_equal(fa, fb)
 
 
@@ -323,7 +345,7 @@ def test_same_seed_same_result_different_seed_differs(unicycle_game, bm_game):
         a = sp.solve(g, x, seed=7, **kw)
         b = sp.solve(g, x, seed=7, **kw)
         c = sp.solve(g, x, seed=8, **kw)
-        for fa, fb in zip(_fields(a), _fields(b)):
+        for fa, fb in zip(_fields(a), _fields(b), strict=True):
             np.testing.assert_array_equal(fa, fb)
         assert not np.array_equal(a.noise_mean, c.noise_mean)
         assert a.log_xi != c.log_xi

@@ -72,7 +72,8 @@ def test_base_game_is_valid():
         (dict(psi=lambda x: jnp.log(-jnp.sum(x * x))), "psi returned non-finite values"),
         (dict(f=lambda x, t: undefined_name), "evaluating f"),  # noqa: F821 - raises inside f
         # the safe set must live in the state space
-        (dict(safe_set=HalfSpace([1.0], 0.0, dims=(3,))), r"safe_set uses coordinates \[3\] but the state has dimension 2"),
+        (dict(safe_set=HalfSpace([1.0], 0.0, dims=(3,))),
+         r"safe_set uses coordinates \[3\] but the state has dimension 2"),
         (dict(safe_set=Box([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])), r"safe_set uses coordinates \[0, 1, 2\]"),
     ],
 )
@@ -197,8 +198,8 @@ def test_time_dependent_sigma_with_varying_lambda_raises():
 def test_state_dependent_but_consistent_lambda():
     # Sigma and G_u scale together: Sigma Sigma^T = 0.09 s(x)^2 = lambda * s(x)^2 / R_u with lambda = 0.18
     s = lambda x: 1.0 + x[0] ** 2
-    g = Game(safe_set=Everywhere(), G_u=lambda x, t: s(x) * jnp.ones((1, 1)), Sigma=lambda x, t: 0.3 * s(x) * jnp.ones((1, 1)),
-             R_u=2.0, eta=1.0, T=1.0, dt=0.1, state_dim=1)
+    g = Game(safe_set=Everywhere(), G_u=lambda x, t: s(x) * jnp.ones((1, 1)),
+             Sigma=lambda x, t: 0.3 * s(x) * jnp.ones((1, 1)), R_u=2.0, eta=1.0, T=1.0, dt=0.1, state_dim=1)
     assert g.lam == pytest.approx(0.18, rel=1e-9)
 
 

@@ -220,7 +220,7 @@ def test_signed_distance_under_jit_vmap_matches_pointwise(unicycle_set):
     pts = np.array([[p[0], p[1], 0.0, 0.0] for p, _ in UNICYCLE_POINTS], np.float32)
     batched = np.asarray(jax.jit(jax.vmap(unicycle_set.signed_distance))(jnp.asarray(pts)))
     np.testing.assert_array_equal(batched > 0, [inside for _, inside in UNICYCLE_POINTS])
-    for row, d in zip(pts, batched):
+    for row, d in zip(pts, batched, strict=True):
         assert d == pytest.approx(sd(unicycle_set, row), abs=1e-7)
 
 

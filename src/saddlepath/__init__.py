@@ -27,10 +27,12 @@ def _configure_host_devices() -> None:
 
 _configure_host_devices()
 
-from . import examples, sets  # noqa: E402
+from . import examples, policies, sets  # noqa: E402
+from .closed_loop import Rollouts, simulate  # noqa: E402
 from .estimator import Solution, solve  # noqa: E402
 from .game import Game, LinearizationError  # noqa: E402
 
 __version__ = "0.1.0"
 
-__all__ = ["Game", "LinearizationError", "Solution", "solve", "sets", "examples", "__version__"]
+__all__ = ["Game", "LinearizationError", "Solution", "solve", "Rollouts", "simulate", "sets", "examples", "policies",
+           "__version__"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from ..fastmath import sincos
 from ..game import Game
 from ..sets import Box
 
@@ -26,8 +27,9 @@ def unicycle(gamma2: float = 2.0, eta: float = 0.67, k: float = 0.2, sigma: floa
         safe = safe - Box(lo, hi, dims=(0, 1))
 
     def f(x, t):
-        px, py, s, th = x[0], x[1], x[2], x[3]
-        return -k * x + jnp.stack([s * jnp.cos(th), s * jnp.sin(th), jnp.zeros_like(s), jnp.zeros_like(s)])
+        s, th = x[2], x[3]
+        sin_th, cos_th = sincos(th)  # vectorizable float32 sin/cos (saddlepath.fastmath)
+        return -k * x + jnp.stack([s * cos_th, s * sin_th, jnp.zeros_like(s), jnp.zeros_like(s)])
 
     def V(x, t):
         return x[0] ** 2 + x[1] ** 2

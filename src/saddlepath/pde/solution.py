@@ -171,14 +171,17 @@ class GridSolution(GridField):
         """``∂_x J(x, t) = −λ ∂_x ξ / ξ``, shape ``(..., n)``."""
         return -self.lam * self.grad_xi(x, t) / np.asarray(self.xi(x, t))[..., None]
 
-    def controls_from_gradient(self, X: np.ndarray, t: float, dJ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(u*, v*)`` at states ``X (P, n)`` and one time ``t`` from ``∂_x J (P, n)``."""
+    def controls_from_gradient(self, X: np.ndarray, t: float, dJ: np.ndarray, Gu: np.ndarray | None = None,
+                               Gv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(u*, v*)`` at states ``X (P, n)`` and one time ``t`` from ``∂_x J (P, n)``.
+
+        ``Gu (P, n, m)`` and ``Gv (P, n, l)`` may be passed when already evaluated."""
         fns = functions_of(self.game)
-        Gu = fns.G_u(X, t)
-        u = -np.einsum("ij,pnj,pn->pi", np.linalg.inv(self.game.R_u_matrix), Gu, dJ)
+        Gu = fns.G_u(X, t) if Gu is None else Gu
+        u = -np.einsum("pm,im->pi", np.sum(Gu * dJ[:, :, None], axis=1), np.linalg.inv(self.game.R_u_matrix))
         if self.game.has_adversary:
-            Gv = fns.G_v(X, t)
-            v = np.einsum("ij,pnj,pn->pi", np.linalg.inv(self.game.R_v_matrix), Gv, dJ)
+            Gv = fns.G_v(X, t) if Gv is None else Gv
+            v = np.einsum("pl,il->pi", np.sum(Gv * dJ[:, :, None], axis=1), np.linalg.inv(self.game.R_v_matrix))
         else:
             v = np.zeros((X.shape[0], 0))
         return u, v

@@ -77,6 +77,14 @@ def _varies_in_time(fn: Callable[[float], np.ndarray], probe_times: np.ndarray) 
     return not all(np.allclose(v, vals[0], rtol=0.0, atol=1e-14 * scale) for v in vals)
 
 
+def _maybe_constant(fn: Callable[[float], np.ndarray], probe_times: np.ndarray) -> Callable[[float], np.ndarray]:
+    """``fn`` itself, or a constant function if ``fn`` does not vary at the probe times."""
+    if _varies_in_time(fn, probe_times):
+        return fn
+    value = np.asarray(fn(float(probe_times[0])))
+    return lambda t: value
+
+
 def _time_levels(game: Game, time_steps: int | None) -> np.ndarray:
     N = game.steps if time_steps is None else int(time_steps)
     if N < 1:
@@ -449,10 +457,19 @@ def failure_probability(game: Game, bounds, shape, policy: Policy = "saddle", *,
     if isinstance(policy, str) and policy not in ("saddle", "none"):
         raise ValueError(f"policy must be 'saddle', 'none', a GridSolution or a callable, got {policy!r}")
 
+    base_f = _maybe_constant(lambda t: fns.drift(Xu, t), probe)
+    Gu_of = _maybe_constant(lambda t: fns.G_u(Xu, t), probe)
+    Gv_of = _maybe_constant(lambda t: fns.G_v(Xu, t), probe) if game.has_adversary else None
+
+    def closed_loop(t: float, u: np.ndarray, v: np.ndarray | None) -> np.ndarray:
+        F = base_f(t) + np.sum(Gu_of(t) * u[:, None, :], axis=2)
+        if Gv_of is not None:
+            F = F + np.sum(Gv_of(t) * v[:, None, :], axis=2)
+        return F
+
     t_sol = 0.0
     if policy == "none":
-        def drift(t: float) -> np.ndarray:
-            return fns.drift(Xu, t)
+        drift = base_f
         coef_time = A_time or _varies_in_time(drift, probe)
     elif policy == "saddle":
         if solution is None:
@@ -466,20 +483,14 @@ def failure_probability(game: Game, bounds, shape, policy: Policy = "saddle", *,
         sol = solution
         same = sol.grid.same_as(grid)
 
-        def controls(t: float) -> tuple[np.ndarray, np.ndarray]:
+        def drift(t: float) -> np.ndarray:
             if same:
                 _, dJ = sol.node_gradient_value(t)
                 dJ = dJ[grid.unknown]
             else:
                 dJ = sol.grad_value(Xu, t)
-            return sol.controls_from_gradient(Xu, t, dJ)
-
-        def drift(t: float) -> np.ndarray:
-            u, v = controls(t)
-            F = fns.drift(Xu, t) + np.einsum("pnm,pm->pn", fns.G_u(Xu, t), u)
-            if game.has_adversary:
-                F = F + np.einsum("pnl,pl->pn", fns.G_v(Xu, t), v)
-            return F
+            u, v = sol.controls_from_gradient(Xu, t, dJ, Gu=Gu_of(t), Gv=Gv_of(t) if Gv_of else None)
+            return closed_loop(t, u, v)
         coef_time = True
     elif callable(policy):
         U = Xu.shape[0]
@@ -489,15 +500,13 @@ def failure_probability(game: Game, bounds, shape, policy: Policy = "saddle", *,
             u = np.asarray(u, dtype=float)
             if u.shape != (U, game.m):
                 raise ValueError(f"policy returned u of shape {u.shape}, expected {(U, game.m)}")
-            F = fns.drift(Xu, t) + np.einsum("pnm,pm->pn", fns.G_u(Xu, t), u)
             if game.has_adversary:
                 if v is None:
                     raise ValueError("policy returned v=None for a game with an adversary")
                 v = np.asarray(v, dtype=float)
                 if v.shape != (U, game.l):
                     raise ValueError(f"policy returned v of shape {v.shape}, expected {(U, game.l)}")
-                F = F + np.einsum("pnl,pl->pn", fns.G_v(Xu, t), v)
-            return F
+            return closed_loop(t, u, v)
         coef_time = True
     else:
         raise TypeError(f"policy must be 'saddle', 'none', a GridSolution or a callable, got {type(policy).__name__}")

@@ -27,6 +27,7 @@ and solved directly.  The result is the solution of each step's system to
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -55,10 +56,15 @@ class StepStats:
         return asdict(self)
 
 
+def _norm(x: np.ndarray) -> float:
+    """Euclidean norm without BLAS (``np.linalg.norm`` is slow under thread contention)."""
+    return math.sqrt(float(np.sum(x * x)))
+
+
 class _ShiftedSolver:
     """Solves ``(I − c L) x = r`` for a few shifts ``c``, reusing factorizations."""
 
-    def __init__(self, size: int, time_dependent: bool, stats: StepStats, rtol: float = 1e-12,
+    def __init__(self, size: int, time_dependent: bool, stats: StepStats, rtol: float = 1e-11,
                  max_sweeps: int = 10):
         self.size = size
         self.time_dependent = time_dependent
@@ -88,11 +94,11 @@ class _ShiftedSolver:
         M = (self.eye - c * L).tocsr()
         t = time.perf_counter()
         x = lu.solve(r)
-        rn = np.linalg.norm(r) or 1.0
+        rn = _norm(r) or 1.0
         prev = np.inf
         for _ in range(self.max_sweeps):
             res = r - M @ x
-            nr = np.linalg.norm(res)
+            nr = _norm(res)
             if nr <= self.rtol * rn:
                 self.stats.seconds_solve += time.perf_counter() - t
                 return x
