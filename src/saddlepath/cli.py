@@ -1,0 +1,185 @@
+"""Command line: ``saddlepath solve|simulate|experiment|list``.
+
+Examples::
+
+    saddlepath solve unicycle --x -0.4 -0.4 0 0 --t 0 --samples 10000
+    saddlepath solve pursuit-evasion --set rv2=3 --json
+    saddlepath simulate unicycle --runs 10 --samples 2000 --set gamma2=7
+    saddlepath experiment paper-exp2 --out results/exp2 --runs 100 --samples 10000
+    saddlepath experiment paper-exp2 --out results/exp2 --resume
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _value(text: str):
+    if "," in text:
+        return [_value(t) for t in text.split(",") if t]
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _overrides(items: list[str] | None) -> dict:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"--set expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = _value(v.strip())
+    return out
+
+
+def _game(name: str, overrides: dict):
+    from . import examples
+
+    if name not in examples.EXAMPLES:
+        raise SystemExit(f"unknown example {name!r}; choose one of: unicycle, pursuit-evasion")
+    try:
+        return examples.EXAMPLES[name](**overrides)
+    except TypeError as e:
+        raise SystemExit(f"bad --set for {name}: {e}") from e
+
+
+def _add_common(p):
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override an example parameter, e.g. --set gamma2=7 --set eta=1 (repeatable)")
+    p.add_argument("--samples", type=int, default=None, help="sample paths per decision (default 10000)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same result")
+    p.add_argument("--no-bridge", action="store_true",
+                   help="plain grid exit check (as in the paper) instead of the Brownian-bridge correction")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="saddlepath", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("solve", help="estimate xi, J, u*, v* at one state and time",
+                       description="Estimate the saddle point (xi, value J, u*, v*) at (x, t) with standard errors.")
+    p.add_argument("example", help="unicycle or pursuit-evasion")
+    p.add_argument("--x", type=float, nargs="+", default=None, help="state (default: the example's start state)")
+    p.add_argument("--t", type=float, default=None, help="time on the grid t0 + k*dt (default t0)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="floating-point precision")
+    _add_common(p)
+
+    p = sub.add_parser("simulate", help="play the game in closed loop and report the failure probability",
+                       description="Closed-loop runs with online path-integral decisions at every step.")
+    p.add_argument("example", help="unicycle or pursuit-evasion")
+    p.add_argument("--x", type=float, nargs="+", default=None, help="start state (default: the example's)")
+    p.add_argument("--runs", type=int, default=100, help="number of closed-loop runs (default 100)")
+    p.add_argument("--agent", default="saddle", choices=("saddle", "unaware", "none"), help="agent policy")
+    p.add_argument("--adversary", default="saddle", choices=("saddle", "none"), help="adversary policy")
+    p.add_argument("--importance", action="store_true", help="warm-started importance sampling for the decisions")
+    p.add_argument("--batch", type=int, default=None, help="runs advanced together per compiled step")
+    p.add_argument("--figure", type=Path, default=None, help="write a PNG of the trajectories here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_common(p)
+
+    p = sub.add_parser("experiment", help="run a named experiment (writes results.json and figures)",
+                       description="Named reproducible experiments; see `saddlepath list`.")
+    p.add_argument("name", help="experiment name (see `saddlepath list`)")
+    p.add_argument("--out", type=Path, required=True, help="output folder for results.json, runs.jsonl and PNGs")
+    p.add_argument("--runs", type=int, default=None, help="closed-loop runs per series (default: the paper's)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
+    p.add_argument("--batch", type=int, default=10, help="runs per saved batch (default 10)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_common(p)
+
+    sub.add_parser("list", help="list the examples and experiments")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "list":
+        from . import examples
+        from .experiments import EXPERIMENTS
+
+        print("examples:   " + ", ".join(sorted(set(examples.EXAMPLES) - {"pursuit_evasion"})))
+        print("experiments:")
+        for name, fn in EXPERIMENTS.items():
+            print(f"  {name:16s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+        return 0
+
+    overrides = _overrides(args.set)
+    if args.command == "experiment":
+        from .experiments import EXPERIMENTS, Settings, run_experiment
+
+        if args.name not in EXPERIMENTS:
+            raise SystemExit(f"unknown experiment {args.name!r}; choose one of {sorted(EXPERIMENTS)}")
+        s = Settings(out=args.out, runs=args.runs, samples=args.samples, seed=args.seed, resume=args.resume,
+                     progress=not args.no_progress, bridge=not args.no_bridge, overrides=overrides, batch=args.batch)
+        res = run_experiment(args.name, s)
+        if args.json:
+            print(json.dumps(res, indent=2, default=str))
+        else:
+            print(f"{args.name}: wrote {args.out / 'results.json'}")
+            for f in res.get("figures", []):
+                print(f"  figure: {f}")
+            for key, ser in (res.get("series") or {}).items():
+                lo, hi = ser["ci"]
+                paper = ser.get("paper_failure_probability")
+                extra = f"   (paper {paper:.2f})" if paper is not None else ""
+                print(f"  {key:14s} P_fail = {ser['failure_probability']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  "
+                      f"{ser['runs']} runs, {ser['seconds_per_run']:.1f} s/run{extra}")
+        return 0
+
+    from . import examples
+    from .estimator import solve
+
+    game = _game(args.example, overrides)
+    x = args.x if args.x is not None else examples.START[args.example]
+    samples = args.samples or 10_000
+    try:
+        if args.command == "solve":
+            sol = solve(game, x, t=args.t, samples=samples, seed=args.seed, bridge=not args.no_bridge, dtype=args.dtype)
+            print(json.dumps(sol.to_dict(), indent=2) if args.json else sol)
+            return 0
+        from .closed_loop import simulate
+
+        ro = simulate(game, x, runs=args.runs, samples=samples, seed=args.seed, agent=args.agent,
+                      adversary=args.adversary, bridge=not args.no_bridge, batch=args.batch,
+                      progress=not args.no_progress, importance=args.importance)
+    except (ValueError, FloatingPointError) as e:
+        print(f"saddlepath: error: {e}", file=sys.stderr)
+        return 2
+    summ = ro.summary()
+    if args.figure is not None:
+        import matplotlib.pyplot as plt
+
+        from . import plotting
+
+        fig, ax = plt.subplots(figsize=(5.5, 5.5))
+        if args.example == "unicycle":
+            plotting.plot_unicycle_runs(ax, ro, title=f"unicycle {game.params}")
+        else:
+            ends = plotting._lengths(ro)
+            plotting.plot_pursuit_runs(ax, [ro.trajectories[i, : ends[i] + 1] for i in range(ro.runs)], ro.failed,
+                                       rho=game.params["rho"], start=tuple(x))
+        summ["figure"] = plotting.save(fig, args.figure)
+    if args.json:
+        print(json.dumps(summ, indent=2, default=str))
+    else:
+        lo, hi = ro.ci
+        print(f"{game.name}: P_fail = {ro.failure_probability:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  ({ro.runs} runs, "
+              f"{samples} samples/decision, {ro.seconds:.1f} s)")
+        print(f"  mean agent cost {summ['mean_agent_cost']:.4f}, mean adversary energy {summ['mean_adversary_energy']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

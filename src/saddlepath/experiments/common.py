@@ -1,0 +1,68 @@
+"""What every experiment shares: parameters, provenance and the results file."""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from .. import __version__
+
+
+@dataclass
+class Settings:
+    """Command-line settings of an experiment (``None``: the experiment's paper default)."""
+
+    out: Path
+    runs: int | None = None
+    samples: int | None = None
+    seed: int = 0
+    resume: bool = False
+    progress: bool = True
+    bridge: bool = True
+    overrides: dict | None = None
+    batch: int = 10
+
+    def get(self, name: str, default):
+        v = getattr(self, name)
+        return default if v is None else v
+
+
+def provenance(settings: Settings, extra: dict | None = None) -> dict:
+    return dict(saddlepath=__version__, jax=jax.__version__, numpy=np.__version__, python=platform.python_version(),
+                platform=platform.platform(), backend=jax.default_backend(), devices=len(jax.devices()),
+                seed=settings.seed, bridge=settings.bridge, date=time.strftime("%Y-%m-%d %H:%M:%S"), **(extra or {}))
+
+
+def _clean(o):
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
+
+
+def write_results(out: Path, results: dict) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.json"
+    path.write_text(json.dumps(_clean(results), indent=2))
+    return path
+
+
+def series_summary(ro) -> dict:
+    """The figures of one series of runs, for results.json (no trajectories)."""
+    s = ro.summary()
+    s["exit_times"] = [None if not np.isfinite(t) else float(t) for t in ro.exit_time]
+    s["failed"] = [bool(f) for f in ro.failed]
+    return s

@@ -1,0 +1,185 @@
+"""The paper's experiments (SPEC §4) as reproducible recipes."""
+
+from __future__ import annotations
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from .. import examples, plotting
+from ..policies import Feedback, Scaled
+from .common import Settings, provenance, series_summary, write_results
+from .store import RunStore, run_series
+
+UNICYCLE_X0 = examples.START["unicycle"]
+PE_X0 = examples.START["pursuit-evasion"]
+
+#: the paper's reported failure probabilities
+PAPER = {"exp1_gamma2_2": 0.90, "exp1_gamma2_7": 0.64, "exp2_aware": 0.23, "exp2_unaware": 0.65}
+
+
+def _unicycle(s: Settings, **defaults):
+    p = dict(defaults)
+    p.update(s.overrides or {})
+    return examples.unicycle(**p)
+
+
+def _pe(s: Settings, **defaults):
+    p = dict(defaults)
+    p.update(s.overrides or {})
+    return examples.pursuit_evasion(**p)
+
+
+def paper_exp1(s: Settings) -> dict:
+    """Experiment 1: η = 0.67, γ² ∈ {2, 7}, runs under (u*, v*) (paper: P_fail 0.90 and 0.64)."""
+    runs, samples = s.get("runs", 100), s.get("samples", 10_000)
+    store = RunStore(s.out, s.resume)
+    res = dict(experiment="paper-exp1", runs=runs, samples=samples, series={})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    for ax, g2 in zip(axes, (2.0, 7.0)):
+        game = _unicycle(s, gamma2=g2, eta=0.67)
+        ro = run_series(store, f"gamma2={g2:g}", game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed,
+                        bridge=s.bridge, progress=s.progress, batch=s.batch)
+        key = f"exp1_gamma2_{g2:g}"
+        res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key], lam=game.lam)
+        plotting.plot_unicycle_runs(ax, ro, title=f"$\\gamma^2$ = {g2:g}, $\\eta$ = 0.67 (paper: {PAPER[key]:.2f})")
+    res["figures"] = [plotting.save(fig, s.out / "paper_exp1.png")]
+    res["provenance"] = provenance(s)
+    write_results(s.out, res)
+    return res
+
+
+def paper_exp2(s: Settings) -> dict:
+    """Experiment 2: γ² = 3, η = 1: aware agent (u*, v*) vs unaware agent (ũ*, v*) (paper: 0.23 vs 0.65)."""
+    runs, samples = s.get("runs", 100), s.get("samples", 10_000)
+    store = RunStore(s.out, s.resume)
+    game = _unicycle(s, gamma2=3.0, eta=1.0)
+    res = dict(experiment="paper-exp2", runs=runs, samples=samples, lam=game.lam,
+               lam_unaware=game.without_adversary().lam, series={})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    for ax, (key, agent, title) in zip(axes, (("exp2_aware", "saddle", "(a) agent aware of the adversary"),
+                                              ("exp2_unaware", "unaware", "(b) agent unaware of the adversary"))):
+        ro = run_series(store, key, game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed, agent=agent,
+                        adversary="saddle", bridge=s.bridge, progress=s.progress, batch=s.batch)
+        res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key])
+        plotting.plot_unicycle_runs(ax, ro, title=f"{title} (paper: {PAPER[key]:.2f})")
+    res["figures"] = [plotting.save(fig, s.out / "paper_exp2.png")]
+    res["provenance"] = provenance(s)
+    write_results(s.out, res)
+    return res
+
+
+def pe_trajectories(s: Settings) -> dict:
+    """Pursuit–evasion: one escaping and one captured run under (u*, v*)."""
+    runs, samples = s.get("runs", 20), s.get("samples", 10_000)
+    store = RunStore(s.out, s.resume)
+    game = _pe(s)
+    ro = run_series(store, "pe", game, PE_X0, runs=runs, samples=samples, seed=s.seed, bridge=s.bridge,
+                    progress=s.progress, batch=s.batch)
+    esc = np.nonzero(~ro.failed)[0]
+    cap = np.nonzero(ro.failed)[0]
+    chosen, flags = [], []
+    ends = plotting._lengths(ro)
+    for idx, f in ((esc, False), (cap, True)):
+        if idx.size:
+            i = int(idx[0])
+            chosen.append(ro.trajectories[i, : ends[i] + 1])
+            flags.append(f)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    plotting.plot_pursuit_runs(ax, chosen, flags, rho=game.params["rho"], start=PE_X0,
+                               title=f"pursuit–evasion, $r_v^2$={game.params['rv2']:g}: escaping (green), "
+                                     f"captured (blue)\n$P_{{fail}}$ over {ro.runs} runs = {ro.failure_probability:.2f}")
+    res = dict(experiment="pe-trajectories", runs=runs, samples=samples, lam=game.lam, series=dict(pe=series_summary(ro)),
+               escaping_run=int(esc[0]) if esc.size else None, captured_run=int(cap[0]) if cap.size else None,
+               figures=[plotting.save(fig, s.out / "pe_trajectories.png")], provenance=provenance(s))
+    write_results(s.out, res)
+    return res
+
+
+PE_RV = (1.1, 1.25, 1.5, 2.0, 3.0)
+
+
+def pe_rv_sweep(s: Settings) -> dict:
+    """Pursuit–evasion: P_fail of the evader against r_v (400 runs per point in the paper)."""
+    runs, samples = s.get("runs", 400), s.get("samples", 10_000)
+    store = RunStore(s.out, s.resume)
+    rvs = tuple((s.overrides or {}).pop("rv", PE_RV)) if s.overrides else PE_RV
+    res = dict(experiment="pe-rv-sweep", runs=runs, samples=samples, r_v=list(rvs), series={})
+    ps, cis = [], []
+    for rv in rvs:
+        game = _pe(s, rv2=rv * rv)
+        ro = run_series(store, f"rv={rv:g}", game, PE_X0, runs=runs, samples=samples, seed=s.seed, bridge=s.bridge,
+                        progress=s.progress, batch=s.batch)
+        res["series"][f"rv={rv:g}"] = dict(series_summary(ro), lam=game.lam)
+        ps.append(ro.failure_probability)
+        cis.append(ro.ci)
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    plotting.plot_pfail_curve(ax, rvs, ps, cis, label=f"saddle point, {runs} runs/point (95% Wilson)")
+    ax.legend(fontsize=8)
+    ax.set_title("evader's failure probability against the pursuer's cost weight", fontsize=9)
+    res["failure_probability"] = ps
+    res["ci"] = [list(c) for c in cis]
+    res["figures"] = [plotting.save(fig, s.out / "pe_rv_sweep.png")]
+    res["provenance"] = provenance(s)
+    write_results(s.out, res)
+    return res
+
+
+def theorem3(s: Settings) -> dict:
+    """Theorem 3 (disturbance attenuation): against adversaries of bounded energy δ,
+    E[φ + ∫(½uᵀu + V)] ≤ E*[…] + (γ²/2)(δ − δ_γ), checked with Monte Carlo errors."""
+    runs, samples = s.get("runs", 100), s.get("samples", 10_000)
+    store = RunStore(s.out, s.resume)
+    game = _unicycle(s, gamma2=3.0, eta=1.0)
+    g2 = float(game.params["gamma2"])
+    rng = np.random.default_rng(s.seed + 17)
+    phase = rng.uniform(0, 2 * np.pi, size=2)
+    freq = rng.uniform(0.5, 2.0, size=2)
+
+    def random_adv(x, t):
+        import jax.numpy as jnp
+
+        return 0.15 * jnp.sin(jnp.asarray(freq, x.dtype) * t + jnp.asarray(phase, x.dtype))
+
+    def constant_adv(x, t):
+        import jax.numpy as jnp
+
+        return jnp.asarray([-0.1, 0.1], x.dtype)
+
+    adversaries = [("saddle", "saddle"), ("saddle x0.5", Scaled(0.5)), ("saddle x1.5", Scaled(1.5)),
+                   ("none", "none"), ("constant", Feedback(constant_adv, name="constant")),
+                   ("random", Feedback(random_adv, name="random"))]
+    rows = {}
+    for name, adv in adversaries:
+        ro = run_series(store, name, game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed, adversary=adv,
+                        bridge=s.bridge, progress=s.progress, batch=s.batch)
+        rows[name] = ro
+    star = rows["saddle"]
+    perf_star = float(np.mean(star.agent_cost))
+    delta_g = float(np.mean(star.adversary_energy))
+    table = {}
+    for name, ro in rows.items():
+        perf = float(np.mean(ro.agent_cost))
+        delta = float(np.mean(ro.adversary_energy))
+        bound = perf_star + g2 / 2 * (delta - delta_g)
+        # standard error of (bound − perf): independent series, so variances add
+        se = float(np.sqrt(np.var(ro.agent_cost, ddof=1) / ro.runs
+                           + np.var(star.agent_cost - g2 / 2 * star.adversary_energy, ddof=1) / star.runs
+                           + (g2 / 2) ** 2 * np.var(ro.adversary_energy, ddof=1) / ro.runs)) if name != "saddle" else 0.0
+        table[name] = dict(performance=perf, performance_stderr=float(np.std(ro.agent_cost, ddof=1) / np.sqrt(ro.runs)),
+                           delta=delta, bound=bound, margin=bound - perf, margin_stderr=se,
+                           holds=bool(bound - perf > -2 * se), failure_probability=ro.failure_probability,
+                           ci=list(ro.ci))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    names = list(table)
+    ax.errorbar(range(len(names)), [table[n]["performance"] for n in names],
+                yerr=[2 * table[n]["performance_stderr"] for n in names], fmt="o", label="E[φ + ∫(½uᵀu + V)] under (u*, v)")
+    ax.plot(range(len(names)), [table[n]["bound"] for n in names], "r_", ms=25, mew=2, label="Theorem 3 bound")
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=20, fontsize=8)
+    ax.set_ylabel("agent's performance")
+    ax.legend(fontsize=8)
+    ax.set_title(f"Theorem 3, unicycle $\\gamma^2$={g2:g}, $\\eta$={game.eta:g}", fontsize=9)
+    res = dict(experiment="theorem3", runs=runs, samples=samples, gamma2=g2, perf_star=perf_star, delta_gamma=delta_g,
+               table=table, figures=[plotting.save(fig, s.out / "theorem3.png")], provenance=provenance(s))
+    write_results(s.out, res)
+    return res
