@@ -225,6 +225,41 @@ def test_game_closed_form_with_adversary(bm_game, x, t):
     assert sol.u[0] < 0 < sol.v[0]  # the agent backs away from the boundary at b, the adversary pushes
 
 
+def test_gradient_uses_the_first_step_noise():
+    """u* comes from the *first* increment ε⁰ at (x, t).  For Brownian motion with constant noise any
+    early increment would do (E[w εʲ] is the same for every j), so here the noise and the control
+    authority drop together after the first step (G_u = s(t), Σ = σ s(t), s = 1 on [0, Δ), ρ = 0.3
+    after; λ = σ² stays constant).  The estimator's exact target is then a 1-D quadrature over ε⁰
+    (bridge exit in the first step, reflection formula with variance σ²ρ²(τ − Δ) after it); an
+    estimator using a later step's noise would return about ρ times it."""
+    sig, rho, dt, T, b, eta = 0.5, 0.3, 0.01, 1.0, 0.15, 1.0
+    s_t = lambda t: jnp.where(t < 0.5 * dt, 1.0, rho)
+    g = sp.Game(safe_set=HalfSpace([1.0], b), G_u=lambda x, t: s_t(t) * jnp.ones((1, 1)),
+                Sigma=lambda x, t: sig * s_t(t) * jnp.ones((1, 1)), R_u=1.0, eta=eta, T=T, dt=dt, state_dim=1)
+    lam = g.lam
+    assert lam == pytest.approx(sig ** 2, rel=1e-9)
+    c = 1.0 - np.exp(-eta / lam)
+    v2 = sig ** 2 * rho ** 2 * (T - dt)
+    sd = sig * np.sqrt(dt)
+
+    def q(e):  # P(exit before T | eps0 = e)
+        a1 = b - sd * e
+        if a1 <= 0:
+            return 1.0
+        pb = np.exp(-2.0 * b * a1 / (sig ** 2 * dt))
+        return pb + (1 - pb) * 2.0 * norm.cdf(-a1 / np.sqrt(v2))
+
+    Ew = quad(lambda e: norm.pdf(e) * (1 - c * q(e)), -12, 12, points=[b / sd], limit=400)[0]
+    Ewe = quad(lambda e: e * norm.pdf(e) * (1 - c * q(e)), -12, 12, points=[b / sd], limit=400)[0]
+    xi = 1.0 - c * 2.0 * norm.cdf(-b / np.sqrt(sig ** 2 * dt + v2))  # time-changed reflection principle
+    assert Ew == pytest.approx(xi, rel=1e-7)
+    u_target = sig * Ewe / Ew / np.sqrt(dt)  # u = R_u^-1 G_u M^+ Sigma m / sqrt(dt) at t = 0
+    sol = sp.solve(g, [0.0], samples=N_XI, seed=23, compaction=False)
+    assert abs(sol.xi - xi) < K * sol.xi_stderr, (sol.xi, xi)
+    assert abs(sol.u[0] - u_target) < K * sol.u_stderr[0], (sol.u, u_target, sol.u_stderr)
+    assert (1 - rho) * abs(u_target) > 3 * K * sol.u_stderr[0]  # power against the wrong step
+
+
 def test_reported_stderrs_match_seed_to_seed_spread(bm_game):
     """The stderrs are honest: over R seeds the spread of the estimates matches the reported stderr.
 
@@ -259,6 +294,29 @@ def test_underflowing_weights_exact_tilted_gaussian():
     assert np.isfinite(sol.log_xi) and sol.ess > 0.1 * N_EXIT
 
 
+@pytest.mark.parametrize("dt", [0.1, 0.002])
+def test_running_cost_exact_gaussian(dt):
+    """V = x, ψ = 0, no exit, λ = σ² = 1: S = Σ_k x_k Δ (Euler, left point) is Gaussian with mean xτ and
+    variance σ²Δ³ Σ_{k<N} k² = σ²Δ³ (N−1)N(2N−1)/6, so log ξ = −xτ/λ + Var/(2λ²) exactly; ε⁰ moves
+    x_1 … x_{N−1}, so tilting gives u = σ m/√Δ = −σ²Δ(N−1)/λ.  As Δ → 0 these tend to the continuum
+    −xτ + τ³/6 and u* = −τ (the right-point sum would give Var with (N+1) in place of (N−1): at Δ = 0.1
+    its log ξ is 0.05 = 12 standard errors away)."""
+    g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=dt,
+                V=lambda x, t: x[0])
+    x, tau = 0.2, 1.0
+    N = round(tau / dt)
+    var = dt ** 3 * (N - 1) * N * (2 * N - 1) / 6
+    log_xi, u = -x * tau + var / 2, -dt * (N - 1)
+    sol = sp.solve(g, [x], samples=N_EXIT, seed=33, compaction=False)
+    rel = sol.value_stderr / sol.lam
+    assert abs(sol.log_xi - log_xi) < K * rel, (sol.log_xi, log_xi, rel)
+    assert abs(sol.value - (-log_xi)) < K * sol.value_stderr
+    assert abs(sol.u[0] - u) < K * sol.u_stderr[0], (sol.u, u, sol.u_stderr)
+    if dt < 0.01:  # the continuum limit, discretization bias Δ/4 = 5e-4 in log ξ (0.1 standard error)
+        assert abs(sol.log_xi - (-x * tau + tau ** 3 / 6)) < K * rel
+        assert abs(sol.u[0] - (-tau)) < K * sol.u_stderr[0]
+
+
 def test_equal_weights_give_exact_desirability():
     # V = psi = 0 and nowhere to exit: every weight is 1, so xi = 1, J = 0, ESS = N exactly
     g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[0.7]], R_u=1.0, eta=1.0, T=1.0, dt=0.1)
@@ -289,9 +347,11 @@ def test_unicycle_matches_authors_scalar_formulas(unicycle_game, gamma2):
     np.testing.assert_allclose(sol.v, v_ref, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(sol.v, -sol.u / gamma2, rtol=1e-5, atol=1e-7)
     assert sol.lam == pytest.approx(sigma ** 2 / (1 - 1 / gamma2), rel=1e-9)
-    # the weights say how many paths carry the estimate (gamma^2 = 7 at 4000 samples: ESS ~ 8)
+    # the weights say how many paths carry the estimate (gamma^2 = 7 at 4000 samples: ESS ~ 10, too few
+    # for any claim about the sign of u; gamma^2 = 2: ESS ~ 150 and u_x ~ 0.9 +- 0.1)
     assert sol.degenerate == (sol.ess < DEGENERATE_ESS)
-    if not sol.degenerate:  # gamma^2 = 2: ESS ~ 150
+    if gamma2 == 2.0:
+        assert sol.ess > 50
         # heading 0 points at the target: the agent speeds up, the adversary brakes
         assert sol.u[0] > K * sol.u_stderr[0]
         assert sol.v[0] < -K * sol.v_stderr[0]

@@ -312,6 +312,13 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
         o = fn(x_j, alive_j, jnp.int32(k), ids_j, jnp.uint32(key_est), jnp.uint32(key_true), alpha)
         h = jax.device_get({key: o[key] for key in ("x", "alive", "exited_now", "running", "adv", "energy", "ess", "finite")})
         live = np.asarray(alive_j)
+        if est is not None:
+            nonfinite = np.asarray(o["res"]["nonfinite"])
+            if np.any(nonfinite[live] > 0):
+                bad = int(np.nonzero(live & (nonfinite > 0))[0][0])
+                raise FloatingPointError(
+                    f"sample paths became non-finite in run {int(ids[bad])} at t={game.t0 + k * game.dt:g} "
+                    f"(x={np.asarray(x_j)[bad].tolist()}): check the dynamics (or reduce dt)")
         if not np.all(h["finite"]):
             bad = int(np.nonzero(~h["finite"])[0][0])
             raise FloatingPointError(f"closed loop became non-finite in run {int(ids[bad])} at t={game.t0 + k * game.dt:g}: "

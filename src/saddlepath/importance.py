@@ -47,9 +47,10 @@ the cross-entropy sense (minimise ``KL(Q* ‖ Q_α)`` over the sequence ``α``, 
 ``p_i`` the normalised IS weights of the samples drawn under ``α^old`` and
 ``1{alive_i,k}`` whether path ``i`` was still running at step ``k``.  Since the
 normals are counter-based (:mod:`saddlepath.random`), every path's noise can be
-recomputed after the rollout; :class:`WarmStart` replays the heaviest paths
-(``top`` per run, which carry all but a negligible share of the weight) step by
-step to get both their noise and when they stopped.  After a decision the
+recomputed after the rollout; :class:`WarmStart` resamples ``replay`` paths
+per run from the weights (systematic resampling, which keeps every weighted
+sum unbiased) and replays them step by step to get both their noise and when
+they stopped.  After a decision the
 updated sequence is the proposal of the next decision (the alpha array is
 indexed by *absolute* step, so "shifting" is advancing the decision index).
 Any proposal keeps the estimators consistent; a better one only lowers their
@@ -279,20 +280,20 @@ class _Kernel:
     ``weights(x, k0, run_ids, active, key, alpha)`` reruns the engine on exactly
     the paths an :class:`~saddlepath.estimator.Estimator` with the same
     arguments draws (same ids, key, alpha) and returns their per-path
-    log-weights and log likelihood ratios; ``moments(...)`` takes those, keeps
-    the ``top`` heaviest paths of each run and replays them step by step,
+    log-weights and log likelihood ratios; ``moments(...)`` takes those,
+    resamples ``replay`` paths per run from the weights and replays them step by step,
     returning the weighted noise sums of the alive paths at every step and the
     diagnostics."""
 
-    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, top: int):
+    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
         dt_ = dtype_of(opts.dtype)
         self.dtype = dt_
         ndev = device_count(opts)
         P = runs * samples
         P_pad = -(-P // ndev) * ndev
-        K = int(min(top, samples))
-        self.top = K
+        K = int(replay)
+        self.replay = K
         rollout = build_rollout(game, P_pad, opts, proposal=True)
         lam = float(game.lam)
         N, n, kdim = game.steps, game.n, game.k
@@ -353,12 +354,18 @@ class _Kernel:
             u_se_p = jnp.sqrt(jnp.maximum(jnp.einsum("rck,rkj,rcj->rc", A, cov_p, A), 0.0))
             ess = 1.0 / jnp.maximum(jnp.sum(p * p, axis=1), 1e-30)
             ess_p = 1.0 / jnp.maximum(jnp.sum(q, axis=1), 1e-30)
-            # --- the heaviest paths, replayed step by step
-            vals, idx = lax.top_k(logw, K)  # (R, K)
-            lse_top = jax.nn.logsumexp(vals, axis=1)
-            coverage = jnp.where(has, jnp.exp(lse_top - lse_safe), 0.0)
-            pk = jnp.where(has[:, None], jnp.exp(vals - jnp.where(has, lse_top, 0.0)[:, None]), 0.0)
-            pk = jnp.where(jnp.isfinite(vals), pk, 0.0).reshape(-1)  # (R*K,)
+            # --- K paths resampled from the weights (systematic resampling), replayed step by step.
+            # Σ_i p_i h_i ≈ (1/K) Σ_j h_{i_j} is unbiased for any h, including the noise at every
+            # step; keeping the K heaviest paths instead would be biased whenever the weights are
+            # spread (heavy paths are those whose noise went one way).
+            cdf = jnp.cumsum(p, axis=1)
+            cdf = cdf / jnp.where(has, cdf[:, -1:], 1.0)
+            u0 = sprandom.uniforms(key, run_ids.astype(jnp.uint32), N + 1, 77, dt_)  # one per run
+            pos = (u0[:, None] + jnp.arange(K, dtype=dt_)[None, :]) / K
+            idx = jnp.minimum(jax.vmap(jnp.searchsorted)(cdf, pos), S - 1).astype(jnp.int32)  # (R, K), sorted
+            distinct = 1 + jnp.sum(idx[:, 1:] != idx[:, :-1], axis=1)
+            vals = jnp.take_along_axis(logw, idx, axis=1)
+            pk = jnp.where(has[:, None] & jnp.isfinite(vals), 1.0 / K, 0.0).astype(dt_).reshape(-1)  # (R*K,)
             tid = jnp.take_along_axis(ids, idx, axis=1).reshape(-1)
             grp = jnp.repeat(jnp.arange(R, dtype=jnp.int32), K)
             xs = jnp.repeat(x, K, axis=0)
@@ -406,8 +413,8 @@ class _Kernel:
             logw_re = -(c["srun"] + term) / lam + c["lr"]
             # replay check: the replayed heavy paths must reproduce the engine's log-weights
             dl = jnp.abs(logw_re - vals.reshape(-1))
-            mism = jnp.max(jnp.where(pk > 1e-6, dl, 0.0).reshape(R, K), axis=1)
-            diag = dict(ess=ess, ess_plain=ess_p, u_se=u_se, u_se_plain=u_se_p, m=m, coverage=coverage,
+            mism = jnp.max(jnp.where(pk > 0, dl, 0.0).reshape(R, K), axis=1)
+            diag = dict(ess=ess, ess_plain=ess_p, u_se=u_se, u_se_plain=u_se_p, m=m, distinct=distinct,
                         replay_mismatch=mism)
             return c["num"], c["den"], c["sq"], diag
 
@@ -418,28 +425,30 @@ class _Kernel:
 _KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, top: int) -> _Kernel:
+def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, replay: int) -> _Kernel:
     per_game = _KERNELS.setdefault(game, {})
-    key = (runs, samples, opts, int(min(top, samples)))
+    key = (runs, samples, opts, int(replay))
     if key not in per_game:
-        per_game[key] = _Kernel(game, runs, samples, opts, top)
+        per_game[key] = _Kernel(game, runs, samples, opts, replay)
     return per_game[key]
 
 
 def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: int,
-                 opts: EngineOptions = EngineOptions(), top: int = 1024) -> dict:
+                 opts: EngineOptions = EngineOptions(), replay: int = 1024) -> dict:
     """Weighted noise moments and diagnostics of one batch (what :class:`WarmStart` uses).
 
     Arguments as for an :class:`~saddlepath.estimator.Estimator` call (``x (R, n)``,
     ``run_ids (R,)``, ``active (R,)``, ``alpha (R, N, k)``); the paths are the
     same.  Returns numpy arrays: ``num (R, N, k)`` = Σ_i p_i 1{alive_i,k} ε_{i,k},
     ``den (R, N)`` = Σ_i p_i 1{alive_i,k}, ``sq (R, N)`` = Σ_i p_i² 1{alive_i,k}
-    (over the ``top`` heaviest paths, weights renormalised over them) and the
-    diagnostics ``ess``, ``ess_plain``, ``u_se``, ``u_se_plain``, ``m``,
-    ``coverage`` (weight share of the replayed paths), ``replay_mismatch``."""
+    (estimated from ``replay`` paths per run resampled from the weights ``p``,
+    each counting ``1/replay``) and the diagnostics ``ess``, ``ess_plain``,
+    ``u_se``, ``u_se_plain``, ``m``, ``distinct`` (distinct paths among the
+    resampled ones) and ``replay_mismatch`` (largest |log-weight| difference
+    between the replay and the engine: a consistency check, ~1e-6)."""
     x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
     R = x.shape[0]
-    ker = _kernel(game, R, int(samples), opts, top)
+    ker = _kernel(game, R, int(samples), opts, replay)
     dt_ = ker.dtype
     args = (x, jnp.int32(k0), jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active, bool), jnp.uint32(key),
             jnp.asarray(alpha, dt_))
@@ -485,8 +494,7 @@ class WarmStart:
     step: step size ``β ∈ (0, 1]`` of the update ``α ← α + β (α_CE − α)``.
     smooth: half-width (steps) of a moving window over which the weighted noise
         sums are pooled before normalising (0 = per step); trades noise for bias.
-    top: heaviest paths per run replayed for the update (their weight share is
-        reported as ``coverage``).
+    replay: paths per run resampled from the weights and replayed for the update.
     min_ess: a run whose proposal ESS falls below this is degenerate: in
         :meth:`decide` its estimate is recomputed with the plain estimator and
         its sequence restarts from the plain samples.
@@ -509,17 +517,16 @@ class WarmStart:
     """
 
     def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 1.0, smooth: int = 0,
-                 top: int = 1024, shrink: float = 0.0, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3):
+                 replay: int = 1024, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3):
         if not 0 < step <= 1:
             raise ValueError(f"step must be in (0, 1], got {step}")
-        if int(iterations) < 0 or int(smooth) < 0 or int(top) < 1:
-            raise ValueError("iterations and smooth must be >= 0 and top >= 1")
+        if int(iterations) < 0 or int(smooth) < 0 or int(replay) < 1:
+            raise ValueError("iterations and smooth must be >= 0 and replay >= 1")
         self.iterations = int(iterations)
         self.refine_samples = refine_samples
         self.step = float(step)
         self.smooth = int(smooth)
-        self.top = int(top)
-        self.shrink = float(shrink)
+        self.replay = int(replay)
         self.min_ess = float(min_ess)
         self.max_alpha = float(max_alpha)
 
@@ -548,9 +555,7 @@ class WarmStart:
 
     # ------------------------------------------------------------ update
     def _apply(self, state: WarmState, mom: dict, k0: int, active) -> np.ndarray:
-        num, den, sq = mom["num"].astype(float), mom["den"].astype(float), mom["sq"].astype(float)
-        # effective number of alive heavy paths at each step (before pooling)
-        ess_k = np.where(sq > 0, den * den / np.where(sq > 0, sq, 1.0), 0.0)
+        num, den = mom["num"].astype(float), mom["den"].astype(float)
         if self.smooth:
             h = self.smooth
             c_num = np.concatenate([np.zeros_like(num[:, :1]), np.cumsum(num, axis=1)], axis=1)
@@ -566,8 +571,6 @@ class WarmStart:
         ok = alive_now & (den > 1e-12) & np.asarray(active, bool)[:, None]
         ok[:, :k0] = False
         inc = np.where(ok[..., None], num / np.where(ok, den, 1.0)[..., None], 0.0) / np.sqrt(state.game.dt)
-        if self.shrink:
-            inc = inc * (ess_k / (ess_k + self.shrink))[..., None]
         a = state.alpha + self.step * inc
         return np.clip(a, -self.max_alpha, self.max_alpha)
 
@@ -579,12 +582,12 @@ class WarmStart:
         ``res`` (the estimator's output, optional) is recorded in the diagnostics.
         Appends to ``state.history`` a dict with ``k``, ``ess`` (IS), ``ess_plain`` (what the plain
         estimator's ESS would be, estimated from the same samples), ``u_se``/``u_se_plain`` likewise,
-        ``coverage`` and ``replay_mismatch``."""
+        ``distinct`` and ``replay_mismatch`` (see :func:`path_moments`)."""
         a_used = state.alpha if alpha is None else np.asarray(alpha, float)
-        mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.top)
+        mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.replay)
         new_alpha = self._apply(dataclasses.replace(state, alpha=a_used), mom, int(k0), active)
         entry = dict(k=int(k0), ess=mom["ess"], ess_plain=mom["ess_plain"], u_se=mom["u_se"],
-                     u_se_plain=mom["u_se_plain"], coverage=mom["coverage"], replay_mismatch=mom["replay_mismatch"])
+                     u_se_plain=mom["u_se_plain"], distinct=mom["distinct"], replay_mismatch=mom["replay_mismatch"])
         if res is not None and "ess" in res:
             entry["ess_estimator"] = np.asarray(res["ess"])
         return dataclasses.replace(state, alpha=new_alpha, k=int(k0), history=state.history + [entry])
@@ -601,7 +604,7 @@ class WarmStart:
         a = state.alpha
         for it in range(self.iterations):
             kk = sprandom.derive_key(int(key), 0x2EF1, it)
-            mom = path_moments(state.game, x, k0, run_ids, active, kk, a, samples, state.opts, self.top)
+            mom = path_moments(state.game, x, k0, run_ids, active, kk, a, samples, state.opts, self.replay)
             a = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active)
             essl.append(mom["ess"])
             essp.append(mom["ess_plain"])

@@ -60,8 +60,11 @@ def bits(skey, ids):
 
 
 def to_unit(b, dtype):
-    """uint32 -> uniform in the open interval (0, 1)."""
-    return ((b >> 8).astype(dtype) + 0.5) * dtype(1.0 / 16777216.0)
+    """uint32 -> uniform on the 23-bit grid ``(j + ½)/2²³`` inside the open interval (0, 1).
+
+    23 bits, not 24: ``1 − 2⁻²⁵`` (the top of a 24-bit grid) rounds to 1.0 in
+    float32 and would turn a normal into ±inf about once per 2²⁴ draws."""
+    return ((b >> 9).astype(dtype) + 0.5) * dtype(1.0 / 8388608.0)
 
 
 def ndtri(u):
@@ -70,7 +73,7 @@ def ndtri(u):
     M. Giles' single-precision ``erfinv`` ("Approximating the erfinv function",
     GPU Computing Gems, 2011): one log, one square root and two short
     polynomials; no trigonometry, so it vectorizes well (about 2.5× faster than
-    Box–Muller on this CPU).  Absolute error below 1e-6 on the 24-bit grid."""
+    Box–Muller on this CPU).  Absolute error below 1e-6 on the uniform grid."""
     dtype = u.dtype
     w = -jnp.log(4.0 * u * (1.0 - u))  # = −log(1 − x²), x = 2u − 1
     w1 = w - 2.5
@@ -91,7 +94,7 @@ def normals(key, ids, step, k: int, dtype, axis: int = -1):
     """Standard normals for one step: ``k`` per path id, stacked on ``axis``.
 
     Each coordinate has its own stream; the normal is the quantile transform of
-    a 24-bit uniform (tails truncated beyond about 5.3σ, probability 1e-7)."""
+    a 23-bit uniform (tails truncated beyond about 5.3σ, probability 1e-7)."""
     cols = [ndtri(to_unit(bits(step_key(key, step, j), ids), dtype)) for j in range(k)]
     return jnp.stack(cols, axis=axis)
 

@@ -90,6 +90,30 @@ def bridge_crossing_probability(d0, d1, grad0, SigT, dt: float):
     return jnp.where(sd > 0, jnp.exp(expo), 0.0)
 
 
+def _soa(fn: Callable, n: int) -> Callable:
+    """Vectorize ``fn(x, t) -> (n,)`` over states stored as columns of ``(n, P)``.
+
+    Each output coordinate is vmapped on its own and stacked on axis 0, so XLA
+    builds the result in structure-of-arrays layout (vmapping the whole vector
+    output makes it row-major and the update loop strided); the simplifier
+    removes the duplicated work."""
+
+    def out(x, t):
+        return jnp.stack([jax.vmap(lambda z, i=i: fn(z, t)[i], in_axes=1)(x) for i in range(n)])
+
+    return out
+
+
+def _const_matvec(A: np.ndarray, v, dtype):
+    """``A @ v`` for a small constant matrix and ``v`` of shape (k, P), as fused
+    multiply-adds that skip zero entries (a tiny matmul would be a library call)."""
+    rows = []
+    for i in range(A.shape[0]):
+        terms = [float(A[i, j]) * v[j] for j in range(A.shape[1]) if A[i, j] != 0]
+        rows.append(sum(terms[1:], terms[0]) if terms else jnp.zeros(v.shape[1:], dtype))
+    return jnp.stack(rows)
+
+
 def _widths(P: int, opts: EngineOptions) -> list[int]:
     ws = [P]
     if opts.compaction:
@@ -125,7 +149,7 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
 
     # Structure-of-arrays layout inside the loop: states are (n, P), so every
     # coordinate is a contiguous vector and XLA's fused loops vectorize.
-    f_v = jax.vmap(game.drift, in_axes=(1, None), out_axes=1)
+    f_v = _soa(game.drift, game.n)
     V_v = jax.vmap(game.state_cost, in_axes=(1, None))
     psi_v = jax.vmap(game.terminal_cost, in_axes=1)
     Sig_v = jax.vmap(game.Sigma_at, in_axes=(1, None), out_axes=2)  # (n, k, P)
@@ -145,8 +169,7 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         eps = sprandom.normals(key, s["ids"], k, kdim, dt_, axis=0)  # (k, P)
         eps = lax.optimization_barrier(eps)  # materialize once: keeps XLA from recomputing it per consumer
         if Sig_c is not None:
-            Sg = jnp.asarray(Sig_c, dt_)
-            noise_dir = Sg @ eps
+            noise_dir = _const_matvec(Sig_c, eps, dt_)
         else:
             SgB = Sig_v(xk, t)
             noise_dir = jnp.einsum("nkp,kp->np", SgB, eps)
@@ -157,7 +180,7 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
             if fb_v is not None:
                 a = a + fb_v(xk, t).astype(dt_)
             # α drift in the noise channel and its Girsanov log-weight
-            drift_a = jnp.asarray(Sig_c, dt_) @ a if Sig_c is not None else jnp.einsum("nkp,kp->np", SgB, a)
+            drift_a = _const_matvec(Sig_c, a, dt_) if Sig_c is not None else jnp.einsum("nkp,kp->np", SgB, a)
             xn = xn + drift_a * dt
             dlr = -jnp.sum(a * eps, axis=0) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=0) * dt
             lr = lr + jnp.where(live, dlr, 0.0)

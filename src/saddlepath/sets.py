@@ -19,6 +19,7 @@ distance elsewhere.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -53,6 +54,19 @@ def _take(x, dims: tuple[int, ...]):
     if dims == tuple(range(dims[0], dims[0] + len(dims))):
         return x[dims[0]:dims[0] + len(dims)]
     return jnp.stack([x[d] for d in dims])
+
+
+def _max(vals):
+    """Elementwise max of a list (not a reduction: keeps XLA's loops fused under vmap)."""
+    return functools.reduce(jnp.maximum, vals)
+
+
+def _min(vals):
+    return functools.reduce(jnp.minimum, vals)
+
+
+def _rows(a):
+    return [a[i] for i in range(a.shape[0])]
 
 
 class SafeSet:
@@ -138,7 +152,8 @@ class Box(SafeSet):
 
     def margin(self, x):
         y = _take(x, self._d)
-        return -jnp.max(jnp.maximum(jnp.asarray(self._lo, y.dtype) - y, y - jnp.asarray(self._hi, y.dtype)))
+        q = jnp.maximum(jnp.asarray(self._lo, y.dtype) - y, y - jnp.asarray(self._hi, y.dtype))
+        return -_max(_rows(q))
 
     @property
     def coords(self):
@@ -173,7 +188,7 @@ class Ball(SafeSet):
 
     def margin(self, x):
         y = _take(x, self._d) - jnp.asarray(self._c, x.dtype)
-        return self.radius**2 - jnp.sum(y * y)
+        return self.radius**2 - sum(r * r for r in _rows(y))
 
     @property
     def coords(self):
@@ -229,10 +244,10 @@ class Union(SafeSet):
     members: tuple[SafeSet, ...]
 
     def signed_distance(self, x):
-        return jnp.max(jnp.stack([m.signed_distance(x) for m in self.members]))
+        return _max([m.signed_distance(x) for m in self.members])
 
     def margin(self, x):
-        return jnp.max(jnp.stack([m.margin(x) for m in self.members]))
+        return _max([m.margin(x) for m in self.members])
 
     @property
     def coords(self):
@@ -249,10 +264,10 @@ class Intersection(SafeSet):
     members: tuple[SafeSet, ...]
 
     def signed_distance(self, x):
-        return jnp.min(jnp.stack([m.signed_distance(x) for m in self.members]))
+        return _min([m.signed_distance(x) for m in self.members])
 
     def margin(self, x):
-        return jnp.min(jnp.stack([m.margin(x) for m in self.members]))
+        return _min([m.margin(x) for m in self.members])
 
     @property
     def coords(self):

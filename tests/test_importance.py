@@ -1,0 +1,255 @@
+"""Importance sampling: proposals, the first-step drift term, warm starts, fallbacks.
+
+Every tolerance comes from the standard errors the estimator reports (or from
+per-step effective sample sizes): ``|a − b| < 4 √(se_a² + se_b²)``.  The fixed
+proposals below were calibrated offline over 40 independent seed pairs: the
+largest deviation was under 3 combined standard errors for every quantity.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import saddlepath as sp
+from saddlepath import random as sprandom
+from saddlepath.estimator import get_estimator
+from saddlepath.examples import START, pursuit_evasion, unicycle
+from saddlepath.importance import Feedback, OpenLoop, WarmStart, as_proposal, path_moments
+from saddlepath.rollout import EngineOptions
+from saddlepath.sets import Everywhere
+
+Z = 4.0  # standard errors
+
+
+@pytest.fixture(scope="module")
+def pe():
+    return pursuit_evasion()
+
+
+@pytest.fixture(scope="module")
+def uni2():
+    return unicycle(T=2.0)
+
+
+@pytest.fixture(scope="module")
+def uni():
+    return unicycle()
+
+
+# Gaussian game with a closed form: dx = σ dw (no exit), ψ(x) = c x₀, λ = σ².
+#   ξ(x, t) = exp(−c x₀/λ + c² σ² (T − t) / (2 λ²)),   u* = −c e₀,
+#   optimal noise-channel drift α* = Σᵀ∇log ξ = −c σ/λ e₀ (constant).
+SIG, C = 0.5, 0.3
+
+
+@pytest.fixture(scope="module")
+def gauss():
+    return sp.Game(safe_set=Everywhere(), G_u=np.eye(2), Sigma=SIG * np.eye(2), R_u=np.eye(2), eta=1.0,
+                   T=1.0, dt=0.01, psi=lambda x: C * x[0], state_dim=2, name="gauss")
+
+
+def gauss_log_xi(game, x, t):
+    lam = game.lam
+    return -C * x[0] / lam + C**2 * SIG**2 * (game.T - t) / (2 * lam**2)
+
+
+def close(a, b, se_a, se_b, z=Z):
+    a, b = np.atleast_1d(a), np.atleast_1d(b)
+    tol = z * np.hypot(np.atleast_1d(se_a), np.atleast_1d(se_b))
+    return np.all(np.abs(a - b) < tol), np.abs(a - b) / np.maximum(tol / z, 1e-300)
+
+
+# ------------------------------------------------------------------ indexing
+def test_open_loop_indexing(pe):
+    N, k = pe.steps, pe.k
+    full = np.arange(N * k, dtype=float).reshape(N, k)
+    # absolute (N, k): rows before k0 are ignored
+    seq = OpenLoop(full).sequence(pe, 7)
+    assert np.all(seq[:7] == 0) and np.all(seq[7:] == full[7:])
+    # remaining horizon (N - k0, k): row 0 is step k0
+    rem = full[:N - 7]
+    seq = OpenLoop(rem).sequence(pe, 7)
+    assert np.all(seq[7:] == rem)
+    # explicit start, longer than needed
+    seq = OpenLoop(full[3:], start=3).sequence(pe, 7)
+    assert np.all(seq[7:] == full[7:])
+    # constant
+    assert np.all(OpenLoop(np.array([1.0, -2.0])).sequence(pe, 5)[5:] == [1.0, -2.0])
+    with pytest.raises(ValueError, match="rows"):
+        OpenLoop(full[:50]).sequence(pe, 7)
+    with pytest.raises(ValueError, match="needs steps"):
+        OpenLoop(full[10:], start=10).sequence(pe, 7)
+    with pytest.raises(ValueError, match="noise dimension"):
+        OpenLoop(np.zeros((N, 3))).sequence(pe, 0)
+    with pytest.raises(ValueError, match="non-finite"):
+        OpenLoop(np.full((N, k), np.nan)).sequence(pe, 0)
+    assert isinstance(as_proposal(np.zeros(k)), OpenLoop)
+    assert isinstance(as_proposal(lambda x, t: jnp.zeros(2)), Feedback)
+
+
+# ----------------------------------------------------------- exactness, zero
+def test_zero_proposal_reproduces_plain(pe):
+    x0 = np.array(START["pursuit_evasion"])
+    a = sp.solve(pe, x0, samples=10_000, seed=3)
+    b = sp.solve(pe, x0, samples=10_000, seed=3, proposal=OpenLoop(np.zeros((pe.steps, pe.k))))
+    for name in ("log_xi", "value", "ess", "exit_fraction"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-6, atol=1e-9, err_msg=name)
+    for name in ("u", "v", "u_stderr", "v_stderr", "noise_mean"):
+        np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-5, atol=1e-7, err_msg=name)
+    assert b.warnings == a.warnings
+
+
+# ------------------------------------------------------- the first-step term
+def test_first_step_drift_gaussian(gauss):
+    """u* = −c e₀ and ξ in closed form; a proposal shifts the first increment by α⁰√Δ."""
+    x0, t = np.array([0.1, -0.2]), 0.2
+    lam = gauss.lam
+    assert lam == pytest.approx(SIG**2)
+    exact_lx = gauss_log_xi(gauss, x0, t)
+    a_star = np.array([-C * SIG / lam, 0.0])
+    fb = Feedback(lambda x, t: jnp.stack([-(x[0] - 0.1) * 2.0 - 0.6, 0.3 * x[1]]))
+    k0 = 20
+    kick = np.zeros((gauss.steps, 2))
+    kick[k0] = [5.0, -5.0]  # a large drift on the first step only
+    props = {"optimal": OpenLoop(a_star), "half": OpenLoop(a_star / 2), "reversed": OpenLoop(-a_star),
+             "kick": OpenLoop(kick), "feedback": fb, "plain": None}
+    for i, (name, prop) in enumerate(props.items()):
+        sol = sp.solve(gauss, x0, t, samples=4000, seed=10 + i, proposal=prop)
+        ok, z = close(sol.log_xi, exact_lx, sol.xi_stderr / sol.xi, 0.0)
+        if name == "optimal":  # zero-variance proposal for ξ: every weight is equal
+            assert sol.ess == pytest.approx(4000, rel=1e-4)
+            assert abs(sol.log_xi - exact_lx) < 1e-4
+        else:
+            assert ok, (name, sol.log_xi, exact_lx, z)
+        ok, z = close(sol.u, [-C, 0.0], sol.u_stderr, 0.0)
+        assert ok, (name, sol.u, sol.u_stderr, z)
+        if name == "kick":
+            # u = σ m/√Δ here, and m contains α⁰√Δ: without that term the estimate is off by σ α⁰
+            wrong = sol.u - SIG * kick[k0]
+            assert np.all(np.abs(wrong - [-C, 0.0]) > 8 * sol.u_stderr), (wrong, sol.u_stderr)
+
+
+# ----------------------------------------------- unbiasedness, fixed proposals
+CASES = [
+    # (game fixture, start, proposal, seeds): pushes toward the boundary and away from it
+    ("pe", "pursuit_evasion", np.array([-1.0, -1.0]), (0, 1)),  # toward the capture disc: ESS ~300 of 1e4 (plain ~9500)
+    ("pe", "pursuit_evasion", np.array([1.0, -1.0]), (2,)),  # sideways
+    ("uni2", "unicycle", np.array([1.0, 0.0]), (0, 1)),  # accelerate into the obstacle: ESS ~110 (plain ~640)
+    ("uni2", "unicycle", np.array([0.0, -1.0]), (2,)),  # turn toward the outer wall
+]
+
+
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_fixed_proposal_agrees_with_plain(case, request):
+    gname, start, alpha, seeds = CASES[case]
+    game = request.getfixturevalue(gname)
+    x0 = np.array(START[start])
+    prop = OpenLoop(alpha, min_ess=0)
+    for s in seeds:
+        a = sp.solve(game, x0, samples=10_000, seed=100 + 2 * s)
+        b = sp.solve(game, x0, samples=10_000, seed=101 + 2 * s, proposal=prop)
+        assert b.ess < a.ess  # these proposals are poor ones
+        for name, va, vb, sa, sb in [("xi", a.xi, b.xi, a.xi_stderr, b.xi_stderr),
+                                     ("J", a.value, b.value, a.value_stderr, b.value_stderr),
+                                     ("u", a.u, b.u, a.u_stderr, b.u_stderr),
+                                     ("v", a.v, b.v, a.v_stderr, b.v_stderr)]:
+            ok, z = close(va, vb, sa, sb)
+            assert ok, (gname, alpha.tolist(), s, name, va, vb, z)
+
+
+# ------------------------------------------------------------- degeneracy
+def test_degenerate_proposal_falls_back(pe):
+    x0 = np.array(START["pursuit_evasion"])
+    plain = sp.solve(pe, x0, samples=10_000, seed=5)
+    bad = np.array([-20.0, -20.0])  # straight into the capture disc
+    sol = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad))
+    assert "fell back to the plain estimator" in sol.warnings[0]
+    assert sol.u.tolist() == plain.u.tolist() and sol.ess == plain.ess
+    raw = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad, fallback=False))
+    assert raw.ess < 10 and "degenerated" in raw.warnings[0] and "fallback=False" in raw.warnings[0]
+
+
+# ------------------------------------------------------------- warm starts
+def test_warm_start_update_finds_gaussian_optimum(gauss):
+    """One update from plain samples estimates α* = −cσ/λ e₀ at every step (CE optimum)."""
+    x0 = np.array([0.0, 0.0])
+    warm = WarmStart()
+    state = warm.init(gauss, 1, samples=4000)
+    key = sprandom.derive_key(1, 2)
+    mom = path_moments(gauss, x0[None], 0, np.zeros(1), np.ones(1, bool), key, state.alpha, 4000)
+    assert mom["replay_mismatch"][0] < 1e-4 and mom["distinct"][0] > 100
+    state = warm.update(state, x0[None], 0, np.zeros(1), np.ones(1, bool), key)
+    a = state.alpha[0]
+    # per-step variance of the update: the weighted mean's (1/ESS; no exits here) plus the
+    # resampling's (at most 1/K for K resampled paths), in units of 1/Δ
+    var_k = (1.0 / mom["ess"][0] + mom["sq"][0] / mom["den"][0] ** 2) / gauss.dt
+    se_mean = np.sqrt(np.sum(var_k)) / gauss.steps  # se of the step-average of the update
+    a_star = -C * SIG / gauss.lam
+    assert abs(a[:, 0].mean() - a_star) < Z * se_mean, (a[:, 0].mean(), a_star, se_mean)
+    assert abs(a[:, 1].mean()) < Z * se_mean
+    # the updated proposal is close to zero-variance for ξ
+    sol = sp.solve(gauss, x0, samples=4000, seed=7, proposal=state.proposal(0))
+    plain = sp.solve(gauss, x0, samples=4000, seed=7)
+    assert sol.ess > 1.2 * plain.ess
+    ok, z = close(sol.log_xi, gauss_log_xi(gauss, x0, 0.0), sol.xi_stderr / sol.xi, 0.0)
+    assert ok, z
+
+
+def test_warm_start_closed_loop_interface(gauss):
+    """decide(): per-run results, fallback for degenerate runs, history, absolute indexing and shift."""
+    R, S = 3, 2000
+    warm = WarmStart(iterations=1, refine_samples=1000)
+    state = warm.init(gauss, R, samples=S)
+    x = np.array([[0.0, 0.0], [0.2, 0.1], [0.0, 0.0]])
+    run_ids = np.arange(R, dtype=np.uint32)
+    active = np.array([True, True, False])
+    plain = get_estimator(gauss, R, S, EngineOptions())
+    for k in range(3):
+        key = sprandom.derive_key(9, k)
+        res, state = warm.decide(state, x, k, run_ids, active, key)
+        assert state.k == k + 1 and np.all(state.alpha[:, : k + 1] == 0)
+        assert res["u"].shape == (R, 2) and not res["fallback"].any()
+        if k == 0:  # the first decision starts from the zero proposal after one refinement
+            assert np.all(state.history[-2]["refine_ess"][0, :2] > 0)
+        ok, z = close(res["u"][:2], np.tile([-C, 0.0], (2, 1)), res["u_se"][:2], 0.0)
+        assert ok, z
+        x = x + 0.01  # any next state
+    assert np.all(state.alpha[2] == 0)  # the inactive run is never updated
+    assert np.all(np.abs(state.alpha[:2, 3:]).sum(axis=(1, 2)) > 0)
+    h = [e for e in state.history if "ess" in e]
+    assert len(h) == 3 and all(e["replay_mismatch"][:2].max() < 1e-4 for e in h)
+    # a degenerate run falls back to the plain estimator: forced here by an impossible min_ess
+    strict = WarmStart(min_ess=np.inf)
+    st2 = strict.init(gauss, R, samples=S, alpha=np.tile([5.0, 5.0], (gauss.steps, 1)))
+    key = sprandom.derive_key(9, 99)
+    res, st2 = strict.decide(st2, x, 4, run_ids, active, key)
+    ref = plain(jnp.asarray(x, jnp.float32), 4, jnp.asarray(run_ids), jnp.asarray(active), key)
+    assert res["fallback"].tolist() == [True, True, False]
+    np.testing.assert_array_equal(res["u"][:2], np.asarray(ref["u"])[:2])
+    # ... and its sequence restarts from the plain samples (not from the degenerate proposal)
+    fresh = strict.update(strict.init(gauss, R, samples=S), x, 4, run_ids, active, key)
+    np.testing.assert_array_equal(st2.alpha[:2], strict.shift(fresh).alpha[:2])
+
+
+def test_warm_start_raises_ess_on_unicycle(uni):
+    """Refined open-loop proposal at the unicycle's start state (T = 10, 1e4 samples).
+
+    Measured (seeds 0-19): plain ESS 2-700 (mean 260), warm-started ESS 6750-6900.
+    Note: this ESS is measured under the proposal; see benchmarks/importance.py for
+    the bias this open-loop proposal carries at this state (it misses the rare
+    paths that survive to T near the target)."""
+    x0 = np.array(START["unicycle"])
+    warm = WarmStart(iterations=3, step=0.5)
+    state = warm.init(uni, 1, samples=10_000)
+    state = warm.refine(state, x0[None], 0, np.zeros(1, np.uint32), np.ones(1, bool), sprandom.derive_key(99))
+    ref_ess = state.history[-1]["refine_ess"][:, 0]
+    assert ref_ess[-1] > 5 * ref_ess[0]  # measured 539 -> 4234 -> 6233
+    prop = state.proposal(0)
+    for s in (1000, 1001):
+        plain = sp.solve(uni, x0, samples=10_000, seed=s)
+        sol = sp.solve(uni, x0, samples=10_000, seed=s, proposal=prop)
+        assert not sol.warnings
+        assert sol.ess > 5 * plain.ess, (sol.ess, plain.ess)
+        assert np.all(sol.u_stderr < plain.u_stderr / 2), (sol.u_stderr, plain.u_stderr)
