@@ -128,7 +128,7 @@ class Estimator:
         self.proposal = proposal
         rollout = build_rollout(game, P_pad, opts, proposal=proposal, feedback=feedback)
         lam, lam_u = self.lam, self.lam_unaware
-        n, k = game.n, game.k
+        k = game.k
         sqrt_dt = float(np.sqrt(game.dt))
         Ru_inv = np.linalg.inv(game.R_u_matrix)
         Rv_inv = np.linalg.inv(game.R_v_matrix) if game.has_adversary else np.zeros((0, 0))
