@@ -189,10 +189,11 @@ def test_warm_start_update_finds_gaussian_optimum(gauss):
     a_star = -C * SIG / gauss.lam
     assert abs(a[:, 0].mean() - a_star) < Z * se_mean, (a[:, 0].mean(), a_star, se_mean)
     assert abs(a[:, 1].mean()) < Z * se_mean
-    # the updated proposal is close to zero-variance for ξ
+    # the updated proposal is close to zero-variance for ξ (measured, keys 2-4: ESS 3909-3954 of 4000
+    # with the default smoothing, 3236-3341 without; plain 2808)
     sol = sp.solve(gauss, x0, samples=4000, seed=7, proposal=state.proposal(0))
     plain = sp.solve(gauss, x0, samples=4000, seed=7)
-    assert sol.ess > 1.2 * plain.ess
+    assert sol.ess > 0.95 * 4000 and plain.ess < 0.75 * 4000, (sol.ess, plain.ess)
     ok, z = close(sol.log_xi, gauss_log_xi(gauss, x0, 0.0), sol.xi_stderr / sol.xi, 0.0)
     assert ok, z
 
@@ -241,7 +242,7 @@ def test_warm_start_raises_ess_on_unicycle(uni):
     the bias this open-loop proposal carries at this state (it misses the rare
     paths that survive to T near the target)."""
     x0 = np.array(START["unicycle"])
-    warm = WarmStart(iterations=3, step=0.5)
+    warm = WarmStart(iterations=3)
     state = warm.init(uni, 1, samples=10_000)
     state = warm.refine(state, x0[None], 0, np.zeros(1, np.uint32), np.ones(1, bool), sprandom.derive_key(99))
     ref_ess = state.history[-1]["refine_ess"][:, 0]

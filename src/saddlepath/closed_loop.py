@@ -183,6 +183,7 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         return _empty(game, samples, seed, ag, ad, bridge)
     out = Rollouts.concatenate(parts)
     out.seconds = time.perf_counter() - t_all
+    out.extra = dict(compile_seconds=float(sum(p.extra.get("compile_seconds", 0.0) for p in parts)))
     return out
 
 
@@ -203,6 +204,7 @@ def _progress(enabled: bool, total: int, desc: str):
 
 
 _STEPPERS: dict = {}
+_WARM: set = set()
 
 
 def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, importance: bool):
@@ -309,7 +311,11 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
         key_est = sprandom.derive_key(seed, 0xE57, k)
         key_true = sprandom.derive_key(seed, 0x7E0, k)
         alpha = warm.alpha() if warm is not None else (est.zero_alpha if est is not None else jnp.zeros((1, 1, game.k), dt_))
+        t_step = time.perf_counter()
         o = fn(x_j, alive_j, jnp.int32(k), ids_j, jnp.uint32(key_est), jnp.uint32(key_true), alpha)
+        if k == 0:
+            jax.block_until_ready(o["x"])
+            first_step = time.perf_counter() - t_step
         h = jax.device_get({key: o[key] for key in ("x", "alive", "exited_now", "running", "adv", "energy", "ess", "finite")})
         live = np.asarray(alive_j)
         if est is not None:
@@ -341,6 +347,10 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
         left = (N - 1 - k) * 0
         bar.update(left)
     seconds = time.perf_counter() - t_start
+    # the first step includes compilation when this batch shape is new; report it apart
+    warm_key = (id(game), R, samples, ag, ad, opts, importance)
+    compile_seconds = first_step if warm_key not in _WARM else 0.0
+    _WARM.add(warm_key)
     xf = traj[np.arange(R), np.where(exit_step > 0, exit_step, N)]
     failed = exit_step > 0
     psi = np.asarray(jax.vmap(game.terminal_cost)(jnp.asarray(xf, dt_)), float)
@@ -351,4 +361,5 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
                     adversary=_policy_name(ad), bridge=bool(bridge), run_ids=np.asarray(run_ids, int),
                     failed=failed[sl], exit_time=np.where(failed, game.t0 + exit_step * game.dt, np.nan)[sl],
                     trajectories=traj[sl], agent_cost=agent_cost[sl], adversary_energy=energy[sl],
-                    game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds)
+                    game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds,
+                    extra=dict(compile_seconds=compile_seconds))

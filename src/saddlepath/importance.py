@@ -359,7 +359,7 @@ class _Kernel:
             # step; keeping the K heaviest paths instead would be biased whenever the weights are
             # spread (heavy paths are those whose noise went one way).
             cdf = jnp.cumsum(p, axis=1)
-            cdf = cdf / jnp.where(has, cdf[:, -1:], 1.0)
+            cdf = cdf / jnp.where(has[:, None], cdf[:, -1:], 1.0)
             u0 = sprandom.uniforms(key, run_ids.astype(jnp.uint32), N + 1, 77, dt_)  # one per run
             pos = (u0[:, None] + jnp.arange(K, dtype=dt_)[None, :]) / K
             idx = jnp.minimum(jax.vmap(jnp.searchsorted)(cdf, pos), S - 1).astype(jnp.int32)  # (R, K), sorted
@@ -516,7 +516,7 @@ class WarmStart:
         state = warm.shift(state)
     """
 
-    def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 1.0, smooth: int = 0,
+    def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 1.0, smooth: int = 5,
                  replay: int = 1024, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3):
         if not 0 < step <= 1:
             raise ValueError(f"step must be in (0, 1], got {step}")

@@ -62,7 +62,8 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
 
     def on_batch(part: Rollouts):
         recs = part.run_records()
-        per = part.seconds / max(part.runs, 1)
+        # wall time per run, compilation excluded (reported once per series in results.json)
+        per = (part.seconds - part.extra.get("compile_seconds", 0.0)) / max(part.runs, 1)
         for r in recs:
             r["seconds"] = per
         parts_seconds.append(part.seconds)

@@ -372,10 +372,10 @@ def solve(game: Game, bounds, shape, *, time_steps: int | None = None, scheme: s
         When no constant ``λ`` exists (Assumption 1).
     """
     grid, times, probe = _prepare(game, bounds, shape, time_steps, boundary, far_field)
+    A_of, A_time = _diffusion(game, grid, probe)
     lam = float(game.lam)
     exit_value = math.exp(-float(game.eta) / lam)
     fns = functions_of(game)
-    A_of, A_time = _diffusion(game, grid, probe)
     Xu = grid.nodes[grid.unknown]
 
     def drift(t: float) -> np.ndarray:
