@@ -343,9 +343,6 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
             bar.set_postfix(t=f"{game.t0 + (k + 1) * game.dt:.2f}", alive=int(np.asarray(h["alive"])[:R_real].sum()))
         if not np.any(h["alive"]):
             break
-    if bar is not None:
-        left = (N - 1 - k) * 0
-        bar.update(left)
     seconds = time.perf_counter() - t_start
     # the first step includes compilation when this batch shape is new; report it apart
     warm_key = (id(game), R, samples, ag, ad, opts, importance)

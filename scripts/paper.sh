@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# The paper reproductions at the paper's settings (long: hours on 2 cores). Resumable:
+# rerun the same command to continue where it stopped. Results land in docs/results/<experiment>/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+OUT=${OUT:-docs/results}
+RUNS_SWEEP=${RUNS_SWEEP:-400}
+for e in paper-exp1 paper-exp2 pe-trajectories; do
+  .venv/bin/saddlepath experiment "$e" --out "$OUT/$e" --samples 10000 --resume --no-progress "$@"
+done
+.venv/bin/saddlepath experiment pe-rv-sweep --out "$OUT/pe-rv-sweep" --samples 10000 --runs "$RUNS_SWEEP" --resume --no-progress "$@"
+.venv/bin/saddlepath experiment theorem3 --out "$OUT/theorem3" --samples 10000 --resume --no-progress "$@"
