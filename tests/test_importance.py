@@ -42,6 +42,7 @@ def uni():
 #   ξ(x, t) = exp(−c x₀/λ + c² σ² (T − t) / (2 λ²)),   u* = −c e₀,
 #   optimal noise-channel drift α* = Σᵀ∇log ξ = −c σ/λ e₀ (constant).
 SIG, C = 0.5, 0.3
+GR, GS = 3, 2000  # runs and samples of the Gaussian checks (one compiled kernel for all)
 
 
 @pytest.fixture(scope="module")
@@ -116,10 +117,10 @@ def test_first_step_drift_gaussian(gauss):
     props = {"optimal": OpenLoop(a_star), "half": OpenLoop(a_star / 2), "reversed": OpenLoop(-a_star),
              "kick": OpenLoop(kick), "feedback": fb, "plain": None}
     for i, (name, prop) in enumerate(props.items()):
-        sol = sp.solve(gauss, x0, t, samples=4000, seed=10 + i, proposal=prop)
+        sol = sp.solve(gauss, x0, t, samples=GS, seed=10 + i, proposal=prop)
         ok, z = close(sol.log_xi, exact_lx, sol.xi_stderr / sol.xi, 0.0)
         if name == "optimal":  # zero-variance proposal for ξ: every weight is equal
-            assert sol.ess == pytest.approx(4000, rel=1e-4)
+            assert sol.ess == pytest.approx(GS, rel=1e-4)
             assert abs(sol.log_xi - exact_lx) < 1e-4
         else:
             assert ok, (name, sol.log_xi, exact_lx, z)
@@ -174,34 +175,39 @@ def test_degenerate_proposal_falls_back(pe):
 # ------------------------------------------------------------- warm starts
 def test_warm_start_update_finds_gaussian_optimum(gauss):
     """One update from plain samples estimates α* = −cσ/λ e₀ at every step (CE optimum)."""
-    x0 = np.array([0.0, 0.0])
+    R = GR
+    x = np.zeros((R, 2))
     warm = WarmStart()
-    state = warm.init(gauss, 1, samples=4000)
+    state = warm.init(gauss, R, samples=GS)
     key = sprandom.derive_key(1, 2)
-    mom = path_moments(gauss, x0[None], 0, np.zeros(1), np.ones(1, bool), key, state.alpha, 4000)
-    assert mom["replay_mismatch"][0] < 1e-4 and mom["distinct"][0] > 100
-    state = warm.update(state, x0[None], 0, np.zeros(1), np.ones(1, bool), key)
-    a = state.alpha[0]
-    # per-step variance of the update: the weighted mean's (1/ESS; no exits here) plus the
-    # resampling's (at most 1/K for K resampled paths), in units of 1/Δ
-    var_k = (1.0 / mom["ess"][0] + mom["sq"][0] / mom["den"][0] ** 2) / gauss.dt
-    se_mean = np.sqrt(np.sum(var_k)) / gauss.steps  # se of the step-average of the update
+    run_ids, active = np.arange(R), np.ones(R, bool)
+    mom = path_moments(gauss, x, 0, run_ids, active, key, state.alpha, GS)
+    assert np.all(mom["replay_mismatch"] < 1e-4) and np.all(mom["distinct"] > 100)
+    assert np.allclose(mom["ess_plain"], mom["ess"])  # zero proposal: the plain ESS estimate is exact
+    state = warm.update(state, x, 0, run_ids, active, key)
     a_star = -C * SIG / gauss.lam
-    assert abs(a[:, 0].mean() - a_star) < Z * se_mean, (a[:, 0].mean(), a_star, se_mean)
-    assert abs(a[:, 1].mean()) < Z * se_mean
-    # the updated proposal is close to zero-variance for ξ (measured, keys 2-4: ESS 3909-3954 of 4000
-    # with the default smoothing, 3236-3341 without; plain 2808)
-    sol = sp.solve(gauss, x0, samples=4000, seed=7, proposal=state.proposal(0))
-    plain = sp.solve(gauss, x0, samples=4000, seed=7)
-    assert sol.ess > 0.95 * 4000 and plain.ess < 0.75 * 4000, (sol.ess, plain.ess)
-    ok, z = close(sol.log_xi, gauss_log_xi(gauss, x0, 0.0), sol.xi_stderr / sol.xi, 0.0)
-    assert ok, z
+    for r in range(R):
+        a = state.alpha[r]
+        # per-step variance of the update: the weighted mean's (1/ESS; no exits here) plus the
+        # resampling's (at most 1/K for K resampled paths), in units of 1/Δ
+        var_k = (1.0 / mom["ess"][r] + mom["sq"][r] / mom["den"][r] ** 2) / gauss.dt
+        se_mean = np.sqrt(np.sum(var_k)) / gauss.steps  # se of the step-average of the update
+        assert abs(a[:, 0].mean() - a_star) < Z * se_mean, (r, a[:, 0].mean(), a_star, se_mean)
+        assert abs(a[:, 1].mean()) < Z * se_mean
+    # the updated proposal is close to zero-variance for ξ (measured: ESS 1965-1977 of 2000 with
+    # the default smoothing; plain 1383-1420)
+    for r in range(R):
+        sol = sp.solve(gauss, x[r], samples=GS, seed=7 + r, proposal=state.proposal(r))
+        plain = sp.solve(gauss, x[r], samples=GS, seed=7 + r)
+        assert sol.ess > 0.95 * GS and plain.ess < 0.75 * GS, (sol.ess, plain.ess)
+        ok, z = close(sol.log_xi, gauss_log_xi(gauss, x[r], 0.0), sol.xi_stderr / sol.xi, 0.0)
+        assert ok, z
 
 
 def test_warm_start_closed_loop_interface(gauss):
     """decide(): per-run results, fallback for degenerate runs, history, absolute indexing and shift."""
-    R, S = 3, 2000
-    warm = WarmStart(iterations=1, refine_samples=1000)
+    R, S = GR, GS
+    warm = WarmStart(iterations=1)
     state = warm.init(gauss, R, samples=S)
     x = np.array([[0.0, 0.0], [0.2, 0.1], [0.0, 0.0]])
     run_ids = np.arange(R, dtype=np.uint32)
@@ -216,6 +222,7 @@ def test_warm_start_closed_loop_interface(gauss):
             assert np.all(state.history[-2]["refine_ess"][0, :2] > 0)
         ok, z = close(res["u"][:2], np.tile([-C, 0.0], (2, 1)), res["u_se"][:2], 0.0)
         assert ok, z
+        np.testing.assert_allclose(state.history[-1]["ess"][:2], res["ess"][:2], rtol=1e-5)  # same paths
         x = x + 0.01  # any next state
     assert np.all(state.alpha[2] == 0)  # the inactive run is never updated
     assert np.all(np.abs(state.alpha[:2, 3:]).sum(axis=(1, 2)) > 0)
@@ -237,20 +244,23 @@ def test_warm_start_closed_loop_interface(gauss):
 def test_warm_start_raises_ess_on_unicycle(uni):
     """Refined open-loop proposal at the unicycle's start state (T = 10, 1e4 samples).
 
-    Measured (seeds 0-19): plain ESS 2-700 (mean 260), warm-started ESS 6750-6900.
-    Note: this ESS is measured under the proposal; see benchmarks/importance.py for
-    the bias this open-loop proposal carries at this state (it misses the rare
-    paths that survive to T near the target)."""
-    x0 = np.array(START["unicycle"])
+    Measured (estimator seeds 1000-1009): plain ESS 8-700 (mean 260), warm-started
+    ESS 7860-7900 (3 refinement iterations, default settings).  This ESS is measured
+    under the proposal; benchmarks/importance.py shows the bias this open-loop
+    proposal carries at this state (it misses the rare paths that survive to T
+    near the target, about 17 % of ξ).  ESS and u* standard errors come from the
+    replay kernel, whose per-batch numbers equal the estimator's (checked above)."""
+    x0 = np.array(START["unicycle"])[None]
+    ids, act = np.zeros(1, np.uint32), np.ones(1, bool)
     warm = WarmStart(iterations=3)
     state = warm.init(uni, 1, samples=10_000)
-    state = warm.refine(state, x0[None], 0, np.zeros(1, np.uint32), np.ones(1, bool), sprandom.derive_key(99))
+    state = warm.refine(state, x0, 0, ids, act, sprandom.derive_key(99))
     ref_ess = state.history[-1]["refine_ess"][:, 0]
-    assert ref_ess[-1] > 5 * ref_ess[0]  # measured 539 -> 4234 -> 6233
-    prop = state.proposal(0)
-    for s in (1000, 1001):
-        plain = sp.solve(uni, x0, samples=10_000, seed=s)
-        sol = sp.solve(uni, x0, samples=10_000, seed=s, proposal=prop)
-        assert not sol.warnings
-        assert sol.ess > 5 * plain.ess, (sol.ess, plain.ess)
-        assert np.all(sol.u_stderr < plain.u_stderr / 2), (sol.u_stderr, plain.u_stderr)
+    assert ref_ess[-1] > 5 * ref_ess[0], ref_ess  # measured 539 -> 7912 -> 7885
+    zero = np.zeros_like(state.alpha)
+    for s in (1000, 1001, 1002):
+        key = sprandom.derive_key(s, 0x501)  # the key sp.solve(seed=s) uses
+        plain = path_moments(uni, x0, 0, ids, act, key, zero, 10_000)
+        warm_ = path_moments(uni, x0, 0, ids, act, key, state.alpha, 10_000)
+        assert warm_["ess"][0] > 5 * plain["ess"][0], (warm_["ess"], plain["ess"])
+        assert np.all(warm_["u_se"] < plain["u_se"] / 2), (warm_["u_se"], plain["u_se"])

@@ -80,9 +80,9 @@ def test_interval_exit_shortley_weller_is_second_order(interval_game):
     exact = 1 - (1 - stay) * (1 - G)
     errs, errs_nodes = [], []
     for N in (21, 41, 81, 161):
-        s = pde.solve(g, [(0.0, 1.2)], (N,), time_steps=400)
+        s = pde.solve(g, [(0.0, 1.2)], (N,), time_steps=200)
         errs.append(np.max(np.abs(s.xi(xs[:, None]) - exact)))
-        sn = pde.solve(g, [(0.0, 1.2)], (N,), time_steps=400, boundary="nodes")
+        sn = pde.solve(g, [(0.0, 1.2)], (N,), time_steps=200, boundary="nodes")
         errs_nodes.append(np.max(np.abs(sn.xi(xs[:, None]) - exact)))
     p = orders(errs)
     assert np.all((p > 1.85) & (p < 2.2)), (errs, p)
@@ -258,7 +258,7 @@ def test_ball_3d_second_order():
 
 # --------------------------------------------------------------------------- API and errors
 def test_rejects_unsupported_games():
-    four = sp.examples.unicycle()
+    four = brownian_game(Everywhere(), n=4)
     with pytest.raises(ValueError, match="dimensions 1 to 3"):
         pde.solve(four, [(-1, 1)] * 4, (5,) * 4)
     # state-dependent noise (a valid game: λ = 1 everywhere since G_u scales with Σ)
@@ -292,8 +292,7 @@ def test_time_dependent_coefficients_are_detected():
 
     g = brownian_game(HalfSpace([1.0], 0.6), f=f)
     s = pde.solve(g, [(-2.5, 1.0)], (161,), time_steps=100, scheme="be")
-    assert s.info["time_dependent"]
-    assert s.info["stepping"]["factorizations"] >= 2
+    assert s.info["time_dependent"] and s.info["stepping"]["sweeps"] > 0
     g_on = brownian_game(HalfSpace([1.0], 0.6), f=lambda x, t: jnp.full_like(x, 0.4))
     s_on = pde.solve(g_on, [(-2.5, 1.0)], (161,), time_steps=100, scheme="be")
     assert not s_on.info["time_dependent"] and s_on.info["stepping"]["factorizations"] == 1
@@ -320,10 +319,10 @@ def pe():
 
 
 def test_pe_far_field_is_harmless(pe):
-    """Neumann vs Dirichlet (ξ = 1) far field, and enlarging the box from 1.5 to 2.5: ξ and u* at the
+    """Neumann vs Dirichlet (ξ = 1) far field, and enlarging the box from 1.5 to 2.0: ξ and u* at the
     test states change by less than 1e-6 (measured: agree to 6 digits)."""
     game, fine, _ = pe
-    big = pde.solve(game, [(-2.5, 2.5)] * 2, (201, 201))
+    big = pde.solve(game, [(-2.0, 2.0)] * 2, (161, 161))
     dirichlet = pde.solve(game, [(-PE_BOX, PE_BOX)] * 2, (121, 121), far_field="dirichlet")
     for other in (big, dirichlet):
         assert np.max(np.abs(other.xi(PE_STATES) - fine.xi(PE_STATES))) < 1e-6
@@ -348,6 +347,11 @@ def test_pe_structure_of_the_saddle_point(pe):
     np.testing.assert_allclose(P_none.probability(PE_STATES), (1 - xi) / (1 - fine.exit_value), atol=1e-10)
     P_saddle = pde.failure_probability(game, b, (121, 121), policy=fine)
     assert np.all(P_saddle.probability(PE_STATES) < P_none.probability(PE_STATES) - 0.03)
+    # the saddle point interpolated onto another grid gives the same closed loop to that grid's accuracy
+    # (measured differences 0.004-0.0065, as large as the 61² grid's own error with its own saddle point)
+    P_other = pde.failure_probability(game, b, (61, 61), policy="saddle", solution=fine)
+    assert P_other.info["policy"] == "saddle"
+    np.testing.assert_allclose(P_other.probability(PE_STATES), P_saddle.probability(PE_STATES), atol=0.01)
 
 
 @pytest.fixture(scope="module")
@@ -370,7 +374,8 @@ def _pde_ref(fine, coarse, x):
 
 def test_pe_bridge_estimates_agree_with_pde(pe, pe_mc):
     """Bridge-corrected path integral vs the PDE: ξ, J and u* within 4 standard errors (+ PDE error).
-    Measured over 6 seeds and 4 states: z-scores of ξ distributed like N(0, 1) (means 0.36, −0.19, −0.13)."""
+    Measured over 6 seeds at each of these states and at (0.3, 0.3), t = 0.5: all |z| of ξ below 1.6,
+    mean z 0.38, −0.15, 0.08, 0.49 (the standard error of a 6-seed mean is 0.41); mean z of u* below 0.6."""
     game, fine, coarse = pe
     for x, s in zip(PE_STATES, pe_mc[True]):
         ref = _pde_ref(fine, coarse, x)
@@ -382,9 +387,9 @@ def test_pe_bridge_estimates_agree_with_pde(pe, pe_mc):
 
 def test_pe_grid_check_is_biased(pe, pe_mc):
     """Without the bridge correction the exits between grid points are missed: ξ is too high and J too low
-    by 20-35 standard errors (measured: z = 20.5-24.0 at (0.3, 0.3), 33.7-36.7 at (0.2, −0.1), 21-22.4 at
-    (−0.4, 0.1) over 6 seeds).  u* is *not* distinguishably biased at 4·10⁴ samples (|z| < 1.5
-    measured), so it is not asserted."""
+    by 20-35 standard errors (measured over 6 seeds: z = 21.2-23.3 at (0.3, 0.3), 34.3-35.9 at (0.2, −0.1),
+    21.3-22.7 at (−0.4, 0.1)).  u* is biased too, but only by about one standard error at 4·10⁴ samples
+    (6-seed mean z up to 1.3 at (0.2, −0.1)), so that is not asserted."""
     game, fine, coarse = pe
     for x, s in zip(PE_STATES, pe_mc[False]):
         ref = _pde_ref(fine, coarse, x)

@@ -104,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `saddlepath` command."""
     args = build_parser().parse_args(argv)
     if args.command == "list":
         from . import examples

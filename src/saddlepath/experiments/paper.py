@@ -10,6 +10,12 @@ from ..policies import Feedback, Scaled
 from .common import Settings, provenance, series_summary, write_results
 from .store import RunStore, run_series
 
+def _save(fig, s: Settings, name: str) -> str:
+    """Save a figure into the output folder; results.json records the file name."""
+    plotting.save(fig, s.out / name)
+    return name
+
+
 UNICYCLE_X0 = examples.START["unicycle"]
 PE_X0 = examples.START["pursuit-evasion"]
 
@@ -42,7 +48,7 @@ def paper_exp1(s: Settings) -> dict:
         key = f"exp1_gamma2_{g2:g}"
         res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key], lam=game.lam)
         plotting.plot_unicycle_runs(ax, ro, title=f"$\\gamma^2$ = {g2:g}, $\\eta$ = 0.67 (paper: {PAPER[key]:.2f})")
-    res["figures"] = [plotting.save(fig, s.out / "paper_exp1.png")]
+    res["figures"] = [_save(fig, s, "paper_exp1.png")]
     res["provenance"] = provenance(s)
     write_results(s.out, res)
     return res
@@ -62,7 +68,7 @@ def paper_exp2(s: Settings) -> dict:
                         adversary="saddle", bridge=s.bridge, progress=s.progress, batch=s.batch)
         res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key])
         plotting.plot_unicycle_runs(ax, ro, title=f"{title} (paper: {PAPER[key]:.2f})")
-    res["figures"] = [plotting.save(fig, s.out / "paper_exp2.png")]
+    res["figures"] = [_save(fig, s, "paper_exp2.png")]
     res["provenance"] = provenance(s)
     write_results(s.out, res)
     return res
@@ -90,7 +96,7 @@ def pe_trajectories(s: Settings) -> dict:
                                      f"captured (blue)\n$P_{{fail}}$ over {ro.runs} runs = {ro.failure_probability:.2f}")
     res = dict(experiment="pe-trajectories", runs=runs, samples=samples, lam=game.lam, series=dict(pe=series_summary(ro)),
                escaping_run=int(esc[0]) if esc.size else None, captured_run=int(cap[0]) if cap.size else None,
-               figures=[plotting.save(fig, s.out / "pe_trajectories.png")], provenance=provenance(s))
+               figures=[_save(fig, s, "pe_trajectories.png")], provenance=provenance(s))
     write_results(s.out, res)
     return res
 
@@ -118,7 +124,7 @@ def pe_rv_sweep(s: Settings) -> dict:
     ax.set_title("evader's failure probability against the pursuer's cost weight", fontsize=9)
     res["failure_probability"] = ps
     res["ci"] = [list(c) for c in cis]
-    res["figures"] = [plotting.save(fig, s.out / "pe_rv_sweep.png")]
+    res["figures"] = [_save(fig, s, "pe_rv_sweep.png")]
     res["provenance"] = provenance(s)
     write_results(s.out, res)
     return res
@@ -180,6 +186,6 @@ def theorem3(s: Settings) -> dict:
     ax.legend(fontsize=8)
     ax.set_title(f"Theorem 3, unicycle $\\gamma^2$={g2:g}, $\\eta$={game.eta:g}", fontsize=9)
     res = dict(experiment="theorem3", runs=runs, samples=samples, gamma2=g2, perf_star=perf_star, delta_gamma=delta_g,
-               table=table, figures=[plotting.save(fig, s.out / "theorem3.png")], provenance=provenance(s))
+               table=table, figures=[_save(fig, s, "theorem3.png")], provenance=provenance(s))
     write_results(s.out, res)
     return res

@@ -167,7 +167,7 @@ def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | No
     ax.set_ylim(-view, view)
     ax.set_xlabel(r"$p_x$ (evader − pursuer)")
     ax.set_ylabel(r"$p_y$")
-    ax.set_title(f"pursuit–evasion: value and evader's $u^*$ at t={t:g} (T={game.T:g}, PDE)")
+    ax.set_title(f"pursuit–evasion (PDE): $J$ and evader's $u^*$, t={t:g}, T={game.T:g}", fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     png = out / "pe_value_map.png"

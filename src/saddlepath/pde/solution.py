@@ -130,13 +130,20 @@ class GridSolution(GridField):
     ``ξ`` solves the linear backward PDE (15) of the paper,
     ``∂_t ξ = V ξ/λ − fᵀ∂_x ξ − ½ Tr(Σ Σᵀ ∂²_x ξ)``, with ``ξ = exp(−η/λ)``
     outside the safe set and ``ξ(·, T) = exp(−ψ/λ)``.  The value is
-    ``J = −λ log ξ`` and the saddle point (paper (13)-(14))
+    ``J = −λ log ξ`` and the saddle point (Theorem 1 (ii) of the paper)
 
         u* = −R_u⁻¹ G_uᵀ ∂_x J,       v* = R_v⁻¹ G_vᵀ ∂_x J,       ∂_x J = −λ ∂_x ξ / ξ.
 
     ``∂_x ξ`` is computed at the nodes (second-order three-point differences
     on the Shortley--Weller arms, see :meth:`Grid.gradient`) and interpolated
     like ``ξ``.
+
+    Accuracy of the interpolation: multilinear, i.e. second order in ``h``
+    and in the stored time step, except in grid cells cut by the safe set's
+    boundary, where the exit nodes hold ``exp(−η/λ)`` (for ``ξ``) or an
+    extension of the neighbouring gradients (for ``∂_x ξ``) and the
+    interpolant is only first-order accurate.  Node values (``values``,
+    ``grad``) carry the full accuracy of the scheme.
 
     Attributes
     ----------

@@ -205,7 +205,8 @@ def _backward(game: Game, grid: Grid, times: np.ndarray, *, drift: Callable[[flo
               reaction: Callable[[float], np.ndarray] | None, A_of: Callable[[float], np.ndarray],
               exit_value: float, far: Callable[[float], np.ndarray], u_T: np.ndarray, scheme: str, rannacher: int,
               time_dependent: bool, fixed_matrix: bool, store_every: int | None, store_bytes: float,
-              with_gradient: bool, probe_times: np.ndarray, drift_scheme: str = "upwind") -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict]:
+              with_gradient: bool, probe_times: np.ndarray,
+              drift_scheme: str = "upwind") -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict]:
     """March one backward problem; returns stored times, node values, gradients and info."""
     if drift_scheme not in DRIFT_SCHEMES:
         raise ValueError(f"drift_scheme must be one of {DRIFT_SCHEMES}, got {drift_scheme!r}")

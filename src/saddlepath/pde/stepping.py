@@ -114,7 +114,8 @@ class _ShiftedSolver:
 
 def march(times: np.ndarray, system: Callable[[float], tuple[sp.csr_matrix, np.ndarray]], u_T: np.ndarray, *,
           scheme: str = "cn", rannacher: int = 2, time_dependent: bool = False,
-          fixed_matrix: bool | None = None, store: Callable[[int, np.ndarray], None] | None = None) -> tuple[np.ndarray, StepStats]:
+          fixed_matrix: bool | None = None,
+          store: Callable[[int, np.ndarray], None] | None = None) -> tuple[np.ndarray, StepStats]:
     """March ``−∂_t u = L(t) u + b(t)`` from ``times[-1]`` back to ``times[0]``.
 
     Parameters

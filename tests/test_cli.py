@@ -1,0 +1,109 @@
+"""Command line and resumable experiments (issue 3)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from saddlepath.cli import main
+
+SMALL = ["--samples", "256", "--set", "T=0.3", "--set", "rho=0.25", "--no-progress"]
+
+
+def test_list_and_help(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "paper-exp1" in out and "pe-rv-sweep" in out and "unicycle" in out
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--help"])
+    assert e.value.code == 0
+    assert "--runs" in capsys.readouterr().out
+
+
+def test_solve_json(capsys):
+    assert main(["solve", "pursuit-evasion", "--samples", "512", "--set", "T=0.5", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["lam"] == pytest.approx(0.2 / (1 - 1 / 2))
+    assert len(d["u"]) == 2 and d["v"][0] == pytest.approx(d["u"][0] / 2, rel=1e-5)
+
+
+def test_solve_bad_input_is_a_clear_error(capsys):
+    assert main(["solve", "pursuit-evasion", "--x", "0.0", "0.0", "--samples", "64"]) == 2
+    assert "outside the safe set" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="bad --set"):
+        main(["solve", "unicycle", "--set", "nonsense=1"])
+
+
+def test_simulate_json_and_figure(tmp_path, capsys):
+    fig = tmp_path / "runs.png"
+    assert main(["simulate", "pursuit-evasion", "--runs", "3", *SMALL, "--json", "--figure", str(fig)]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["runs"] == 3 and 0 <= d["failure_probability"] <= 1 and len(d["ci"]) == 2
+    assert fig.stat().st_size > 1000
+
+
+def _experiment(out: Path, *extra: str):
+    return main(["experiment", "pe-trajectories", "--out", str(out), "--runs", "4", "--batch", "1", *SMALL, *extra])
+
+
+def _strip(res: dict) -> dict:
+    """Everything but timings and provenance."""
+    res = copy.deepcopy(res)
+    res.pop("provenance")
+    for s in res["series"].values():
+        s.pop("seconds")
+        s.pop("seconds_per_run")
+    return res
+
+
+def test_resume_after_interruption_equals_uninterrupted(tmp_path):
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert _experiment(full) == 0
+    ref = json.loads((full / "results.json").read_text())
+    lines = (full / "runs.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    # an interruption: two runs written, the third cut in the middle of its line
+    cut.mkdir()
+    (cut / "runs.jsonl").write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    assert _experiment(cut, "--resume") == 0
+    got = json.loads((cut / "results.json").read_text())
+    assert _strip(got) == _strip(ref)
+    # without --resume the folder starts afresh (and gives the same result again)
+    assert _experiment(cut) == 0
+    assert _strip(json.loads((cut / "results.json").read_text())) == _strip(ref)
+
+
+def test_resume_after_a_killed_process(tmp_path):
+    """A real SIGKILL while the experiment runs, then --resume: same results as uninterrupted."""
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "saddlepath.cli", "experiment", "pe-trajectories", "--out", str(out), "--runs", "6",
+           "--batch", "1", "--samples", "2048", "--set", "T=0.5", "--set", "rho=0.25", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
+    runs = out / "runs.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if runs.exists() and runs.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.05)
+    killed = proc.poll() is None
+    if killed:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_before = runs.read_text().count("\n")
+    assert subprocess.run([*cmd, "--resume"], capture_output=True).returncode == 0
+    ref = tmp_path / "ref"
+    cmd_ref = [c if c != str(out) else str(ref) for c in cmd]
+    assert subprocess.run(cmd_ref, capture_output=True).returncode == 0
+    a = json.loads((out / "results.json").read_text())
+    b = json.loads((ref / "results.json").read_text())
+    assert _strip(a) == _strip(b)
+    if killed:
+        assert n_before < 6
