@@ -19,6 +19,10 @@ Default runtime: about 2-3 minutes on 2 CPU cores (most of it the 1e6-path refer
 
 from __future__ import annotations
 
+# isort: off
+import saddlepath as sp  # first: it gives XLA one host device per CPU core before JAX loads
+# isort: on
+
 import argparse
 import json
 import platform
@@ -28,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import saddlepath as sp
 from saddlepath import random as sprandom
 from saddlepath.estimator import get_estimator
 from saddlepath.examples import START, unicycle

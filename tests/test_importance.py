@@ -164,7 +164,7 @@ def test_fixed_proposal_agrees_with_plain(case, request):
 def test_degenerate_proposal_falls_back(pe):
     x0 = np.array(START["pursuit_evasion"])
     plain = sp.solve(pe, x0, samples=10_000, seed=5)
-    bad = np.array([-20.0, -20.0])  # straight into the capture disc
+    bad = np.array([-50.0, -50.0])  # straight into the capture disc (ESS 2.1 of 1e4 at this seed)
     sol = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad))
     assert "fell back to the plain estimator" in sol.warnings[0]
     assert sol.u.tolist() == plain.u.tolist() and sol.ess == plain.ess

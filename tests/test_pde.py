@@ -420,3 +420,23 @@ def test_pe_closed_loop_failure_probability_matches_pde():
     assert lo - err <= P <= hi + err, (ro.failure_probability, ro.ci, P, time.perf_counter() - t)
     # and the test can tell the saddle point from no control at all
     assert P_none > hi + err
+
+
+def test_pde_validation_experiments_write_results(pe, pe_mc, tmp_path):
+    """Smoke test of the experiment functions on a coarse grid (the game object is shared with the
+    tests above, so its compiled estimators are reused)."""
+    import json
+
+    from saddlepath.experiments.pde_validation import pde_compare, pe_value_map
+
+    game, _, _ = pe
+    r = pe_value_map(tmp_path, game=game, h=0.05, half_width=1.5, view=0.8, quiver=9)
+    assert (tmp_path / "pe_value_map.png").stat().st_size > 10_000
+    assert 0 < r["p_fail_saddle"] < r["p_fail_none"] < 1
+    c = pde_compare(tmp_path, samples=40_000, seed=11, game=game, h=0.05, half_width=1.5, simulate=False)
+    assert (tmp_path / "pde_compare.png").stat().st_size > 10_000
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert set(saved) == {"pe_value_map", "pde_compare"}
+    for row, s in zip(c["states"], pe_mc[True]):
+        assert row["bridge"]["xi"] == pytest.approx(s.xi, rel=1e-12)  # same seed, same estimator
+        assert row["bridge"]["within_4se"] and not row["grid_check"]["within_4se"]

@@ -50,11 +50,21 @@ normals are counter-based (:mod:`saddlepath.random`), every path's noise can be
 recomputed after the rollout; :class:`WarmStart` resamples ``replay`` paths
 per run from the weights (systematic resampling, which keeps every weighted
 sum unbiased) and replays them step by step to get both their noise and when
-they stopped.  After a decision the
-updated sequence is the proposal of the next decision (the alpha array is
-indexed by *absolute* step, so "shifting" is advancing the decision index).
-Any proposal keeps the estimators consistent; a better one only lowers their
-variance.
+they stopped.  After a decision the updated sequence is the proposal of the
+next decision (the alpha array is indexed by *absolute* step, so "shifting" is
+advancing the decision index).
+
+Limits
+------
+Any proposal keeps the estimators consistent, but not every proposal helps at
+a finite sample size.  The ESS is measured *under the proposal*: a proposal
+that misses a region carrying part of ``E_P[w]`` shows a large ESS and small
+standard errors and is still off.  At the unicycle's start state (T = 10) the
+refined open-loop proposal concentrates on the dominant "exit quickly" paths
+(ESS ≈ 0.8 S instead of ≈ 0.03 S) and misses the rare paths that survive to T
+near the target, about 17 % of ξ: log ξ comes out ≈ 0.18 low and u*₁ ≈ 0.09
+high, several of its own standard errors (``benchmarks/importance.py``).  The
+ESS threshold only catches proposals that collapse onto a handful of paths.
 """
 
 from __future__ import annotations
@@ -296,7 +306,7 @@ class _Kernel:
         self.replay = K
         rollout = build_rollout(game, P_pad, opts, proposal=True)
         lam = float(game.lam)
-        N, n, kdim = game.steps, game.n, game.k
+        N, kdim = game.steps, game.k
         t0, dt = float(game.t0), float(game.dt)
         sqrt_dt = float(np.sqrt(dt))
         eta = float(game.eta)
@@ -346,7 +356,7 @@ class _Kernel:
             m = jnp.einsum("rs,rsk->rk", p, eps0)
             d = eps0 - m[:, None, :]
             cov = jnp.einsum("rs,rsk,rsj->rkj", p * p, d, d)
-            lq = 2.0 * logw - log_lr - 2.0 * lse_safe[:, None]  # plain-weight² ratio, see WarmStart docs
+            lq = 2.0 * logw - log_lr - 2.0 * lse_safe[:, None]  # see path_moments: the plain weights' q_i
             q = jnp.where(has[:, None] & jnp.isfinite(logw), jnp.exp(lq), 0.0)
             cov_p = jnp.einsum("rs,rsk,rsj->rkj", q, d, d)
             A = jax.vmap(gain, in_axes=(0, None))(x, t)  # (R, m, k)
@@ -442,10 +452,21 @@ def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: i
     same.  Returns numpy arrays: ``num (R, N, k)`` = Σ_i p_i 1{alive_i,k} ε_{i,k},
     ``den (R, N)`` = Σ_i p_i 1{alive_i,k}, ``sq (R, N)`` = Σ_i p_i² 1{alive_i,k}
     (estimated from ``replay`` paths per run resampled from the weights ``p``,
-    each counting ``1/replay``) and the diagnostics ``ess``, ``ess_plain``,
-    ``u_se``, ``u_se_plain``, ``m``, ``distinct`` (distinct paths among the
-    resampled ones) and ``replay_mismatch`` (largest |log-weight| difference
-    between the replay and the engine: a consistency check, ~1e-6)."""
+    each counting ``1/replay``) and the diagnostics
+
+    * ``ess``, ``u_se``, ``m``: the batch's effective sample size, u* standard
+      errors and weighted first-step noise (equal to the estimator's);
+    * ``ess_plain``, ``u_se_plain``: what the *plain* estimator's ESS and u*
+      standard errors would be at this sample size, estimated from the same
+      samples: with ``ℓ_i = −S_i/λ + log L_i`` (``L = dP/dQ``),
+      ``E_P[w²] = E_Q[w² L]`` gives ``ESS_plain ≈ (Σ e^ℓ)² / Σ e^{2ℓ − log L}``
+      and the plain delta-method covariance of m is ``Σ_i q_i d_i d_iᵀ`` with
+      ``q_i = e^{2ℓ_i − log L_i} / (Σ e^ℓ)²`` (exact for the zero proposal; an
+      estimate otherwise, blind to what the proposal does not sample);
+    * ``distinct``: distinct paths among the resampled ones;
+    * ``replay_mismatch``: the largest |log-weight| difference between the
+      replay and the engine over the resampled paths (a consistency check,
+      ~1e-6; a large value means the replay no longer follows the engine)."""
     x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
     R = x.shape[0]
     ker = _kernel(game, R, int(samples), opts, replay)

@@ -49,6 +49,7 @@ class EngineOptions:
     dtype: str = "float32"  #: "float32" or "float64" (the latter enables JAX's x64 mode)
     compaction: bool = True  #: drop exited paths from the working set
     min_width: int = 128  #: smallest working set per device before compaction stops
+    shrink: float = 0.5  #: each compaction level keeps this fraction of the previous width
     devices: int | None = None  #: number of local devices to shard over (None: all)
     unroll: int = 1  #: Euler steps per loop iteration (steps past T are masked; >1 measured slower on CPU)
 
@@ -115,10 +116,11 @@ def _const_matvec(A: np.ndarray, v, dtype):
 
 
 def _widths(P: int, opts: EngineOptions) -> list[int]:
+    """Working-set widths of the compaction levels: ``P``, then shrinking by ``opts.shrink``."""
     ws = [P]
     if opts.compaction:
-        while ws[-1] // 2 >= opts.min_width:
-            ws.append(ws[-1] // 2)
+        while int(ws[-1] * opts.shrink) >= opts.min_width:
+            ws.append(int(ws[-1] * opts.shrink))
     return ws
 
 

@@ -10,6 +10,7 @@ from ..policies import Feedback, Scaled
 from .common import Settings, provenance, series_summary, write_results
 from .store import RunStore, run_series
 
+
 def _save(fig, s: Settings, name: str) -> str:
     """Save a figure into the output folder; results.json records the file name."""
     plotting.save(fig, s.out / name)

@@ -30,6 +30,7 @@ import numpy as np
 from .. import pde
 from ..estimator import solve as mc_solve
 from ..examples import pursuit_evasion
+from ..game import Game
 
 __all__ = ["pe_value_map", "pde_compare", "pe_game", "pde_pair", "DEFAULT_STATES"]
 
@@ -39,9 +40,30 @@ DEFAULT_STATES = ((0.3, 0.3), (0.2, -0.1), (-0.4, 0.1))
 _GAME_KEYS = ("rv2", "eta", "sigma2", "rho", "T", "dt", "t0")
 
 
-def pe_game(**kw: Any):
-    """The pursuit--evasion game with the example's keyword arguments (``rv2, eta, sigma2, rho, T, dt, t0``)."""
-    return pursuit_evasion(**{k: v for k, v in kw.items() if k in _GAME_KEYS})
+def pe_game(**kw: Any) -> Game:
+    """The pursuit--evasion game with the example's keyword arguments (``rv2, eta, sigma2, rho, T, dt, t0``).
+
+    Raises
+    ------
+    TypeError
+        For any other keyword (a misspelt option must not be ignored silently)."""
+    unknown = sorted(set(kw) - set(_GAME_KEYS))
+    if unknown:
+        raise TypeError(f"unknown option(s) {unknown}; the game takes {list(_GAME_KEYS)}")
+    return pursuit_evasion(**kw)
+
+
+def _provenance() -> dict:
+    import platform
+
+    import jax
+    import scipy
+
+    from .. import __version__
+
+    return dict(saddlepath=__version__, jax=jax.__version__, numpy=np.__version__, scipy=scipy.__version__,
+                python=platform.python_version(), platform=platform.platform(), backend=jax.default_backend(),
+                date=time.strftime("%Y-%m-%d %H:%M:%S"))
 
 
 def _default_half_width(game) -> float:
@@ -89,7 +111,7 @@ def pde_pair(game, half_width: float, h: float, time_steps: int | None = None, *
 
 def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | None = None, t: float | None = None,
                  x0: Sequence[float] = (0.3, 0.3), time_steps: int | None = None, view: float = 1.0,
-                 quiver: int = 21, **game_kw: Any) -> dict:
+                 quiver: int = 21, game: Game | None = None, **game_kw: Any) -> dict:
     """The pursuit--evasion value map ``J(·, t)`` and saddle-point control field from the PDE.
 
     Parameters
@@ -111,6 +133,8 @@ def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | No
         Half-width of the plotted window.
     quiver : int
         Arrows per axis of the control field.
+    game : Game, optional
+        A pursuit--evasion game to use instead of building one from ``game_kw``.
     **game_kw :
         Arguments of :func:`saddlepath.examples.pursuit_evasion` (``rv2, eta,
         sigma2, rho, T, dt``).
@@ -127,7 +151,7 @@ def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | No
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    game = pe_game(**game_kw)
+    game = pe_game(**game_kw) if game is None else game
     t = float(game.t0) if t is None else float(t)
     hw = _default_half_width(game) if half_width is None else float(half_width)
     N = int(round(2 * hw / h)) + 1
@@ -181,7 +205,7 @@ def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | No
         p_fail_none=float(p_none.probability(x0, t)),
         grid=dict(bounds=bounds, shape=[N, N], h=2 * hw / (N - 1), time_steps=sol.info["time_steps"]),
         seconds=dict(xi=t_sol, failure_saddle=t_fail), pde_info=sol.info, failure_info=p_saddle.info,
-        figure=png.name,
+        figure=png.name, provenance=_provenance(),
     )
     _write_results(out, "pe_value_map", res)
     return res
@@ -198,7 +222,7 @@ def _simulate_api():
 def pde_compare(out_dir: str | Path, samples: int = 10_000, runs: int = 400, seed: int = 0, *,
                 states: Sequence[Sequence[float]] = DEFAULT_STATES, t: float | None = None, h: float = 0.02,
                 half_width: float | None = None, time_steps: int | None = None, sim_samples: int | None = None,
-                simulate: bool = True, **game_kw: Any) -> dict:
+                simulate: bool = True, game: Game | None = None, **game_kw: Any) -> dict:
     """Path-integral estimates against the PDE reference in the pursuit--evasion game.
 
     For every state, :func:`saddlepath.solve` with ``samples`` paths (once with
@@ -231,6 +255,9 @@ def pde_compare(out_dir: str | Path, samples: int = 10_000, runs: int = 400, see
         Sample paths per closed-loop decision.
     simulate : bool
         Run the closed-loop comparison.
+    game : Game, optional
+        A pursuit--evasion game to use instead of building one from ``game_kw``
+        (reusing a game object reuses its compiled estimators).
     **game_kw :
         Arguments of :func:`saddlepath.examples.pursuit_evasion`.
 
@@ -246,7 +273,7 @@ def pde_compare(out_dir: str | Path, samples: int = 10_000, runs: int = 400, see
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    game = pe_game(**game_kw)
+    game = pe_game(**game_kw) if game is None else game
     t = float(game.t0) if t is None else float(t)
     hw = _default_half_width(game) if half_width is None else float(half_width)
     t_start = time.perf_counter()
@@ -345,6 +372,6 @@ def pde_compare(out_dir: str | Path, samples: int = 10_000, runs: int = 400, see
                                    time_steps=fine.info["time_steps"]),
                          coarse=dict(shape=list(coarse.grid.shape), h=float(coarse.grid.h[0]),
                                      time_steps=coarse.info["time_steps"]), half_width=hw),
-               seconds_pde=t_pde, figure=png.name)
+               seconds_pde=t_pde, figure=png.name, provenance=_provenance())
     _write_results(out, "pde_compare", res)
     return res
