@@ -9,12 +9,13 @@ a large plain reference (the seeds' plain samples pooled, and optionally one
 ``--reference`` -sample plain run), which exposes the bias a unimodal proposal
 carries here.  Part 2 (``closed_loop``): ``--runs`` closed-loop runs of
 ``--decisions`` decisions under the warm-started (u*, v*), with the proposal
-carried from decision to decision (``WarmStart.decide``), and the plain
-estimator evaluated at the same states for comparison.
+carried from decision to decision (``WarmStart.decide``, with 0 and 1
+refinement iterations per decision), and the plain estimator evaluated at the
+same states for comparison.
 
     .venv/bin/python benchmarks/importance.py [--seeds 20] [--reference 1000000] [--decisions 25]
 
-Default runtime: about 2-3 minutes on 2 CPU cores (most of it the 1e6-path reference).
+Default runtime: about 2 minutes on 2 CPU cores.
 """
 
 from __future__ import annotations
@@ -111,11 +112,11 @@ def part_start(game, x0, args) -> dict:
     return out, state
 
 
-def part_closed_loop(game, x0, alpha0, args) -> dict:
+def part_closed_loop(game, x0, alpha0, args, iterations: int) -> dict:
     """Closed loop under the warm-started saddle point; the plain estimator evaluated at the same states."""
     R, S, D = args.runs, args.samples, args.decisions
     opts = EngineOptions()
-    warm = WarmStart(iterations=0)
+    warm = WarmStart(iterations=iterations)
     state = warm.init(game, R, samples=S, opts=opts, alpha=alpha0)
     plain = get_estimator(game, R, S, opts)
     x = np.tile(x0, (R, 1))
@@ -155,7 +156,8 @@ def part_closed_loop(game, x0, alpha0, args) -> dict:
         active = active & inside
     ew = np.concatenate([r["ess_warm"] for r in rows])
     ep = np.concatenate([r["ess_plain"] for r in rows])
-    return dict(runs=R, samples=S, decisions=len(rows), seconds=time.perf_counter() - t0,
+    return dict(refine_iterations_per_decision=iterations, runs=R, samples=S, decisions=len(rows),
+                seconds=time.perf_counter() - t0,
                 ess_warm_median=float(np.median(ew)), ess_plain_median=float(np.median(ep)),
                 ess_ratio_median=float(np.median(ew / ep)),
                 ess_warm_min=float(ew.min()), ess_plain_min=float(ep.min()),
@@ -171,6 +173,7 @@ def main():
     ap.add_argument("--reference", type=int, default=1_000_000, help="plain reference samples (0: skip)")
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--decisions", type=int, default=25, help="closed-loop decisions (0: skip part 2)")
+    ap.add_argument("--cl-iterations", default="0,1", help="refinement iterations per closed-loop decision (list)")
     ap.add_argument("--T", type=float, default=10.0, help="unicycle horizon")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()
@@ -181,7 +184,8 @@ def main():
                   machine=dict(platform=platform.platform(), devices=[str(d) for d in jax.devices()]))
     result["start"], state = part_start(game, x0, args)
     if args.decisions:
-        result["closed_loop"] = part_closed_loop(game, x0, state.alpha[0], args)
+        result["closed_loop"] = [part_closed_loop(game, x0, state.alpha[0], args, int(it))
+                                 for it in args.cl_iterations.split(",")]
     result["seconds"] = time.perf_counter() - t
     text = json.dumps(result, indent=1, default=float)
     print(text)

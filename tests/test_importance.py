@@ -1,9 +1,15 @@
 """Importance sampling: proposals, the first-step drift term, warm starts, fallbacks.
 
 Every tolerance comes from the standard errors the estimator reports (or from
-per-step effective sample sizes): ``|a − b| < 4 √(se_a² + se_b²)``.  The fixed
-proposals below were calibrated offline over 40 independent seed pairs: the
-largest deviation was under 3 combined standard errors for every quantity.
+per-step effective sample sizes): ``|a − b| < 4 √(se_a² + se_b²)``.
+
+The fixed proposals of ``test_fixed_proposal_agrees_with_plain`` were run
+offline on 40 independent seed pairs (seeds 100-179, 1e4 samples): the largest
+deviations over ξ, J, u*, v* were 3.1 (pursuit-evasion, push toward the disc),
+3.2 (push away), 2.7 (unicycle T=2, accelerate) and 3.8 (turn) combined standard
+errors, always in ξ/J.  A sideways push in the pursuit-evasion game (ESS 66-700
+of 1e4) reached 4.9 in one pair of 40: with poor proposals the reported standard
+error of ξ is itself unreliable (heavy-tailed weights), so it is not used here.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import saddlepath as sp
 from saddlepath import random as sprandom
 from saddlepath.estimator import get_estimator
 from saddlepath.examples import START, pursuit_evasion, unicycle
-from saddlepath.importance import Feedback, OpenLoop, WarmStart, as_proposal, path_moments
+from saddlepath.importance import Feedback, OpenLoop, WarmStart, _kernel, as_proposal, path_moments
 from saddlepath.rollout import EngineOptions
 from saddlepath.sets import Everywhere
 
@@ -135,10 +141,10 @@ def test_first_step_drift_gaussian(gauss):
 # ----------------------------------------------- unbiasedness, fixed proposals
 CASES = [
     # (game fixture, start, proposal, seeds): pushes toward the boundary and away from it
-    ("pe", "pursuit_evasion", np.array([-1.0, -1.0]), (0, 1)),  # toward the capture disc: ESS ~300 of 1e4 (plain ~9500)
-    ("pe", "pursuit_evasion", np.array([1.0, -1.0]), (2,)),  # sideways
-    ("uni2", "unicycle", np.array([1.0, 0.0]), (0, 1)),  # accelerate into the obstacle: ESS ~110 (plain ~640)
-    ("uni2", "unicycle", np.array([0.0, -1.0]), (2,)),  # turn toward the outer wall
+    ("pe", "pursuit_evasion", np.array([-1.0, -1.0]), (0, 1)),  # toward the capture disc: ESS ~270 of 1e4 (plain ~9550)
+    ("pe", "pursuit_evasion", np.array([1.0, 1.0]), (2,)),  # away from the disc: ESS ~640
+    ("uni2", "unicycle", np.array([1.0, 0.0]), (0, 1)),  # accelerate into the obstacle: ESS ~115 (plain ~640)
+    ("uni2", "unicycle", np.array([0.0, -1.0]), (2,)),  # turn toward the outer wall: ESS ~175
 ]
 
 
@@ -184,6 +190,12 @@ def test_warm_start_update_finds_gaussian_optimum(gauss):
     mom = path_moments(gauss, x, 0, run_ids, active, key, state.alpha, GS)
     assert np.all(mom["replay_mismatch"] < 1e-4) and np.all(mom["distinct"] > 100)
     assert np.allclose(mom["ess_plain"], mom["ess"])  # zero proposal: the plain ESS estimate is exact
+    # per-path weights handed in (as an estimator returning them would) give the same moments
+    ker = _kernel(gauss, R, GS, EngineOptions(), 1024)
+    logw, log_lr = ker.weights(jnp.asarray(x, jnp.float32), jnp.int32(0), jnp.asarray(run_ids, jnp.uint32),
+                               jnp.asarray(active), jnp.uint32(key), jnp.asarray(state.alpha, jnp.float32))
+    mom2 = path_moments(gauss, x, 0, run_ids, active, key, state.alpha, GS, logw=logw, log_lr=log_lr)
+    np.testing.assert_array_equal(mom2["num"], mom["num"])
     state = warm.update(state, x, 0, run_ids, active, key)
     a_star = -C * SIG / gauss.lam
     for r in range(R):
@@ -194,8 +206,8 @@ def test_warm_start_update_finds_gaussian_optimum(gauss):
         se_mean = np.sqrt(np.sum(var_k)) / gauss.steps  # se of the step-average of the update
         assert abs(a[:, 0].mean() - a_star) < Z * se_mean, (r, a[:, 0].mean(), a_star, se_mean)
         assert abs(a[:, 1].mean()) < Z * se_mean
-    # the updated proposal is close to zero-variance for ξ (measured: ESS 1965-1977 of 2000 with
-    # the default smoothing; plain 1383-1420)
+    # the updated proposal is close to zero-variance for ξ (measured: ESS 1942-1971 of 2000 with
+    # the default smoothing, 1515-1669 without; plain 1373-1396)
     for r in range(R):
         sol = sp.solve(gauss, x[r], samples=GS, seed=7 + r, proposal=state.proposal(r))
         plain = sp.solve(gauss, x[r], samples=GS, seed=7 + r)
@@ -244,8 +256,9 @@ def test_warm_start_closed_loop_interface(gauss):
 def test_warm_start_raises_ess_on_unicycle(uni):
     """Refined open-loop proposal at the unicycle's start state (T = 10, 1e4 samples).
 
-    Measured (estimator seeds 1000-1009): plain ESS 8-700 (mean 260), warm-started
-    ESS 7860-7900 (3 refinement iterations, default settings).  This ESS is measured
+    Measured (estimator seeds 1000-1009): plain ESS 213-617, warm-started ESS
+    7798-7857 (3 refinement iterations, default settings): ratio >= 12.7, u*
+    standard errors smaller by >= 3.4.  This ESS is measured
     under the proposal; benchmarks/importance.py shows the bias this open-loop
     proposal carries at this state (it misses the rare paths that survive to T
     near the target, about 17 % of ξ).  ESS and u* standard errors come from the
@@ -256,7 +269,7 @@ def test_warm_start_raises_ess_on_unicycle(uni):
     state = warm.init(uni, 1, samples=10_000)
     state = warm.refine(state, x0, 0, ids, act, sprandom.derive_key(99))
     ref_ess = state.history[-1]["refine_ess"][:, 0]
-    assert ref_ess[-1] > 5 * ref_ess[0], ref_ess  # measured 539 -> 7912 -> 7885
+    assert ref_ess[-1] > 5 * ref_ess[0], ref_ess  # measured 438 -> 7767 -> 7967
     zero = np.zeros_like(state.alpha)
     for s in (1000, 1001, 1002):
         key = sprandom.derive_key(s, 0x501)  # the key sp.solve(seed=s) uses

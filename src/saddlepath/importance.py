@@ -444,7 +444,7 @@ def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, replay: in
 
 
 def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: int,
-                 opts: EngineOptions = EngineOptions(), replay: int = 1024) -> dict:
+                 opts: EngineOptions = EngineOptions(), replay: int = 1024, logw=None, log_lr=None) -> dict:
     """Weighted noise moments and diagnostics of one batch (what :class:`WarmStart` uses).
 
     Arguments as for an :class:`~saddlepath.estimator.Estimator` call (``x (R, n)``,
@@ -466,15 +466,20 @@ def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: i
     * ``distinct``: distinct paths among the resampled ones;
     * ``replay_mismatch``: the largest |log-weight| difference between the
       replay and the engine over the resampled paths (a consistency check,
-      ~1e-6; a large value means the replay no longer follows the engine)."""
+      ~1e-6; a large value means the replay no longer follows the engine).
+
+    ``logw`` and ``log_lr`` (``(R, samples)``: per-path ``−S/λ + log dP/dQ``, ``−inf`` for
+    invalid paths, and ``log dP/dQ``) skip the rerun of the engine when the caller has them.
+    """
     x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
     R = x.shape[0]
     ker = _kernel(game, R, int(samples), opts, replay)
     dt_ = ker.dtype
     args = (x, jnp.int32(k0), jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active, bool), jnp.uint32(key),
             jnp.asarray(alpha, dt_))
-    logw, lr = ker.weights(*args)
-    num, den, sq, diag = ker.moments(logw, lr, *args)
+    if logw is None or log_lr is None:
+        logw, log_lr = ker.weights(*args)
+    num, den, sq, diag = ker.moments(jnp.asarray(logw, dt_), jnp.asarray(log_lr, dt_), *args)
     out = jax.device_get(dict(num=num, den=den, sq=sq, **diag))
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -600,12 +605,16 @@ class WarmStart:
         """Update every run's sequence from the batch an estimator drew with ``(x, k0, run_ids, active, key,
         warm.alpha(state))`` (pass the same arguments: the paths are replayed from the counter-based noise).
 
-        ``res`` (the estimator's output, optional) is recorded in the diagnostics.
+        ``res`` (the estimator's output, optional) is recorded in the diagnostics; if it holds
+        per-path ``logw`` and ``log_lr`` arrays ``(R, samples)`` they are used instead of rerunning
+        the engine to recover the paths' weights.
         Appends to ``state.history`` a dict with ``k``, ``ess`` (IS), ``ess_plain`` (what the plain
         estimator's ESS would be, estimated from the same samples), ``u_se``/``u_se_plain`` likewise,
         ``distinct`` and ``replay_mismatch`` (see :func:`path_moments`)."""
         a_used = state.alpha if alpha is None else np.asarray(alpha, float)
-        mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.replay)
+        per_path = res is not None and "logw" in res and "log_lr" in res
+        mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.replay,
+                           logw=res["logw"] if per_path else None, log_lr=res["log_lr"] if per_path else None)
         new_alpha = self._apply(dataclasses.replace(state, alpha=a_used), mom, int(k0), active)
         entry = dict(k=int(k0), ess=mom["ess"], ess_plain=mom["ess_plain"], u_se=mom["u_se"],
                      u_se_plain=mom["u_se_plain"], distinct=mom["distinct"], replay_mismatch=mom["replay_mismatch"])
