@@ -9,9 +9,9 @@ a large plain reference (the seeds' plain samples pooled, and optionally one
 ``--reference`` -sample plain run), which exposes the bias a unimodal proposal
 carries here.  Part 2 (``closed_loop``): ``--runs`` closed-loop runs of
 ``--decisions`` decisions under the warm-started (u*, v*), with the proposal
-carried from decision to decision (``WarmStart.decide``, with 0 and 1
-refinement iterations per decision), and the plain estimator evaluated at the
-same states for comparison.
+carried from decision to decision (``WarmStart.decide``, step 0.5, no
+refinement per decision unless ``--cl-iterations``), and the plain estimator
+evaluated at the same states for comparison.
 
     .venv/bin/python benchmarks/importance.py [--seeds 20] [--reference 1000000] [--decisions 25]
 
@@ -72,10 +72,10 @@ def part_start(game, x0, args) -> dict:
     S = args.samples
     out = dict(samples=S, seeds=args.seeds)
     t = time.perf_counter()
-    warm = WarmStart(iterations=args.iterations)
+    warm = WarmStart(iterations=args.iterations, step=1.0)
     state = warm.init(game, 1, samples=S)
     state = warm.refine(state, x0[None], 0, np.zeros(1, np.uint32), np.ones(1, bool), sprandom.derive_key(99))
-    out["refine"] = dict(iterations=args.iterations, ess_per_iteration=state.history[-1]["refine_ess"][:, 0].tolist(),
+    out["refine"] = dict(iterations=args.iterations, step=1.0, ess_per_iteration=state.history[-1]["refine_ess"][:, 0].tolist(),
                          seconds=time.perf_counter() - t)
     prop = OpenLoop(state.alpha[0], start=0, min_ess=0)
     seeds = range(1000, 1000 + args.seeds)
@@ -116,7 +116,7 @@ def part_closed_loop(game, x0, alpha0, args, iterations: int) -> dict:
     """Closed loop under the warm-started saddle point; the plain estimator evaluated at the same states."""
     R, S, D = args.runs, args.samples, args.decisions
     opts = EngineOptions()
-    warm = WarmStart(iterations=iterations)
+    warm = WarmStart(iterations=iterations, step=args.cl_step)
     state = warm.init(game, R, samples=S, opts=opts, alpha=alpha0)
     plain = get_estimator(game, R, S, opts)
     x = np.tile(x0, (R, 1))
@@ -156,7 +156,7 @@ def part_closed_loop(game, x0, alpha0, args, iterations: int) -> dict:
         active = active & inside
     ew = np.concatenate([r["ess_warm"] for r in rows])
     ep = np.concatenate([r["ess_plain"] for r in rows])
-    return dict(refine_iterations_per_decision=iterations, runs=R, samples=S, decisions=len(rows),
+    return dict(refine_iterations_per_decision=iterations, step=args.cl_step, runs=R, samples=S, decisions=len(rows),
                 seconds=time.perf_counter() - t0,
                 ess_warm_median=float(np.median(ew)), ess_plain_median=float(np.median(ep)),
                 ess_ratio_median=float(np.median(ew / ep)),
@@ -173,7 +173,8 @@ def main():
     ap.add_argument("--reference", type=int, default=1_000_000, help="plain reference samples (0: skip)")
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--decisions", type=int, default=25, help="closed-loop decisions (0: skip part 2)")
-    ap.add_argument("--cl-iterations", default="0,1", help="refinement iterations per closed-loop decision (list)")
+    ap.add_argument("--cl-iterations", default="0", help="refinement iterations per closed-loop decision (list)")
+    ap.add_argument("--cl-step", type=float, default=0.5, help="WarmStart step size in the closed loop")
     ap.add_argument("--T", type=float, default=10.0, help="unicycle horizon")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()

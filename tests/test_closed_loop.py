@@ -113,3 +113,12 @@ def test_unaware_agent_uses_single_agent_lambda():
     unaware = sp.simulate(game, [0.5], runs=8, samples=512, seed=2, agent="unaware", adversary="none", progress=False)
     # same noise, different policies: trajectories differ
     assert not np.allclose(aware.trajectories, unaware.trajectories)
+
+
+def test_importance_sampled_closed_loop_runs_and_is_reproducible():
+    game = _bm_game(T=0.3, dt=0.05, with_adversary=True)
+    a = sp.simulate(game, [0.5], runs=3, samples=256, seed=4, importance=True, progress=False)
+    b = sp.simulate(game, [0.5], runs=3, samples=256, seed=4, importance=True, progress=False)
+    np.testing.assert_array_equal(a.trajectories, b.trajectories)
+    assert a.extra["importance"] and len(a.extra["fallbacks"]) == 3
+    assert np.all(np.isfinite(a.ess[:, 0])) and np.all(a.ess[:, 0] > 1)

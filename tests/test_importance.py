@@ -183,7 +183,7 @@ def test_warm_start_update_finds_gaussian_optimum(gauss):
     """One update from plain samples estimates α* = −cσ/λ e₀ at every step (CE optimum)."""
     R = GR
     x = np.zeros((R, 2))
-    warm = WarmStart()
+    warm = WarmStart(step=1.0)  # the plain cross-entropy update
     state = warm.init(gauss, R, samples=GS)
     key = sprandom.derive_key(1, 2)
     run_ids, active = np.arange(R), np.ones(R, bool)
@@ -257,7 +257,7 @@ def test_warm_start_raises_ess_on_unicycle(uni):
     """Refined open-loop proposal at the unicycle's start state (T = 10, 1e4 samples).
 
     Measured (estimator seeds 1000-1009): plain ESS 213-617, warm-started ESS
-    7798-7857 (3 refinement iterations, default settings): ratio >= 12.7, u*
+    7798-7857 (3 refinement iterations with step 1): ratio >= 12.7, u*
     standard errors smaller by >= 3.4.  This ESS is measured
     under the proposal; benchmarks/importance.py shows the bias this open-loop
     proposal carries at this state (it misses the rare paths that survive to T
@@ -265,7 +265,7 @@ def test_warm_start_raises_ess_on_unicycle(uni):
     replay kernel, whose per-batch numbers equal the estimator's (checked above)."""
     x0 = np.array(START["unicycle"])[None]
     ids, act = np.zeros(1, np.uint32), np.ones(1, bool)
-    warm = WarmStart(iterations=3)
+    warm = WarmStart(iterations=3, step=1.0)
     state = warm.init(uni, 1, samples=10_000)
     state = warm.refine(state, x0, 0, ids, act, sprandom.derive_key(99))
     ref_ess = state.history[-1]["refine_ess"][:, 0]

@@ -183,7 +183,10 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         return _empty(game, samples, seed, ag, ad, bridge)
     out = Rollouts.concatenate(parts)
     out.seconds = time.perf_counter() - t_all
-    out.extra = dict(compile_seconds=float(sum(p.extra.get("compile_seconds", 0.0) for p in parts)))
+    out.extra = dict(compile_seconds=float(sum(p.extra.get("compile_seconds", 0.0) for p in parts)),
+                     importance=bool(importance))
+    if any(p.extra.get("fallbacks") is not None for p in parts):
+        out.extra["fallbacks"] = [f for p in parts for f in (p.extra.get("fallbacks") or [0] * p.runs)]
     return out
 
 
@@ -208,13 +211,15 @@ _WARM: set = set()
 
 
 def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, importance: bool):
-    """A compiled ``step(x, alive, m, g, k, run_ids, keys, ...)`` for R runs (cached)."""
+    """``(estimator or None, advance)`` for R runs (cached): the estimator gives the decisions'
+    per-run dict, ``advance(x, alive, k, run_ids, key_true, res)`` applies the policies and moves
+    the true system one step with its own noise and the same exit rule as the estimator."""
     cache_key = (id(game), R, samples, ag, ad, opts, importance)
     hit = _STEPPERS.get(cache_key)
     if hit is not None and hit[0] is game:
         return hit[1]
     needs_est = isinstance(ag, Saddle | Unaware) or isinstance(ad, Saddle)
-    est = get_estimator(game, R, samples, opts, unaware=isinstance(ag, Unaware), proposal=importance) if needs_est else None
+    est = get_estimator(game, R, samples, opts, unaware=isinstance(ag, Unaware)) if needs_est else None
     dt_ = dtype_of(opts.dtype)
     dt = float(game.dt)
     sqrt_dt = float(np.sqrt(dt))
@@ -241,12 +246,8 @@ def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, impo
             v = jnp.zeros((R_, game.l), dt_)
         return u.astype(dt_), v.astype(dt_)
 
-    def step(x, alive, k, run_ids, key_est, key_true, alpha):
+    def advance(x, alive, k, run_ids, key_true, res):
         t = jnp.asarray(game.t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
-        if est is not None:
-            res = est._run(x, k, run_ids, alive, key_est, alpha)
-        else:
-            res = {}
         u, v = controls(x, t, res)
         f = jax.vmap(game.drift, in_axes=(0, None))(x, t)
         Gu = jax.vmap(game.G_u_at, in_axes=(0, None))(x, t)
@@ -265,15 +266,20 @@ def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, impo
         ctrl = 0.5 * jnp.einsum("rm,mn,rn->r", u, Ru, u)
         adv_q = 0.5 * jnp.einsum("rl,lj,rj->r", v, Rv, v)
         energy = jnp.sum(v * v, axis=-1) * dt
-        finite = jnp.all(jnp.isfinite(xn), axis=-1) & jnp.all(jnp.isfinite(u), axis=-1) & jnp.all(jnp.isfinite(v), axis=-1)
+        finite = (jnp.all(jnp.isfinite(xn), axis=-1) & jnp.all(jnp.isfinite(u), axis=-1)
+                  & jnp.all(jnp.isfinite(v), axis=-1))
         ess = res.get("ess", jnp.full(x.shape[0], jnp.nan, dt_))
+        nonfinite = res.get("nonfinite", jnp.zeros(x.shape[0], jnp.int32))
         xn = jnp.where(alive[:, None], xn, x)
         return dict(x=xn, alive=alive & ~out, exited_now=alive & out, running=(ctrl + V) * dt,
-                    adv=adv_q * dt, energy=energy, ess=ess, finite=finite | ~alive, res=res, u=u, v=v)
+                    adv=adv_q * dt, energy=energy, ess=ess, finite=finite | ~alive, nonfinite=nonfinite)
 
-    fn = jax.jit(step)
-    _STEPPERS[cache_key] = (game, (fn, est))
-    return fn, est
+    out = (est, jax.jit(advance))
+    _STEPPERS[cache_key] = (game, out)
+    return out
+
+
+_RES_KEYS = ("u", "v", "u_unaware", "ess", "nonfinite")
 
 
 def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: int, ag, ad, *, bridge: bool = True,
@@ -282,7 +288,7 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     opts = EngineOptions(bridge=bool(bridge), dtype=dtype)
     R_real = len(run_ids)
     R = max(R_real, pad_to or R_real)
-    fn, est = _stepper(game, R, samples, ag, ad, opts, importance)
+    est, advance = _stepper(game, R, samples, ag, ad, opts, importance)
     dt_ = dtype_of(dtype)
     N, n = game.steps, game.n
     ids = np.zeros(R, np.uint32)
@@ -297,34 +303,42 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     energy = np.zeros(R)
     ess = np.full((R, N), np.nan)
     exit_step = np.full(R, -1)
-    warm = None
-    if importance:
+    warm = wstate = None
+    fallbacks = np.zeros(R, int)
+    if importance and est is not None:
         from .importance import WarmStart
 
-        warm = WarmStart(game, R, samples)
+        warm = WarmStart()
+        wstate = warm.init(game, R, samples, opts, k0=0, unaware=isinstance(ag, Unaware))
     x_j = jnp.asarray(x, dt_)
     alive_j = jnp.asarray(alive)
     ids_j = jnp.asarray(ids)
     t_start = time.perf_counter()
-    k = 0
+    first_step = 0.0
     for k in range(N):
         key_est = sprandom.derive_key(seed, 0xE57, k)
         key_true = sprandom.derive_key(seed, 0x7E0, k)
-        alpha = warm.alpha() if warm is not None else (est.zero_alpha if est is not None else jnp.zeros((1, 1, game.k), dt_))
         t_step = time.perf_counter()
-        o = fn(x_j, alive_j, jnp.int32(k), ids_j, jnp.uint32(key_est), jnp.uint32(key_true), alpha)
+        if est is None:
+            res = {}
+        elif warm is not None:
+            full, wstate = warm.decide(wstate, x_j, k, ids_j, alive_j, key_est)
+            fallbacks += np.asarray(full["fallback"], int)
+            res = {key: jnp.asarray(full[key]) for key in _RES_KEYS if key in full}
+        else:
+            full = est(x_j, k, ids_j, alive_j, key_est)
+            res = {key: full[key] for key in _RES_KEYS if key in full}
+        o = advance(x_j, alive_j, jnp.int32(k), ids_j, jnp.uint32(key_true), res)
         if k == 0:
             jax.block_until_ready(o["x"])
             first_step = time.perf_counter() - t_step
-        h = jax.device_get({key: o[key] for key in ("x", "alive", "exited_now", "running", "adv", "energy", "ess", "finite")})
+        h = jax.device_get(o)
         live = np.asarray(alive_j)
-        if est is not None:
-            nonfinite = np.asarray(o["res"]["nonfinite"])
-            if np.any(nonfinite[live] > 0):
-                bad = int(np.nonzero(live & (nonfinite > 0))[0][0])
-                raise FloatingPointError(
-                    f"sample paths became non-finite in run {int(ids[bad])} at t={game.t0 + k * game.dt:g} "
-                    f"(x={np.asarray(x_j)[bad].tolist()}): check the dynamics (or reduce dt)")
+        if np.any(np.asarray(h["nonfinite"])[live] > 0):
+            bad = int(np.nonzero(live & (np.asarray(h["nonfinite"]) > 0))[0][0])
+            raise FloatingPointError(
+                f"sample paths became non-finite in run {int(ids[bad])} at t={game.t0 + k * game.dt:g} "
+                f"(x={np.asarray(x_j)[bad].tolist()}): check the dynamics (or reduce dt)")
         if not np.all(h["finite"]):
             bad = int(np.nonzero(~h["finite"])[0][0])
             raise FloatingPointError(f"closed loop became non-finite in run {int(ids[bad])} at t={game.t0 + k * game.dt:g}: "
@@ -335,8 +349,6 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
         ess[:, k] = np.where(live, h["ess"], np.nan)
         exit_step = np.where(h["exited_now"], k + 1, exit_step)
         traj[:, k + 1] = h["x"]
-        if warm is not None:
-            warm.update(o["res"], x_j, k, key_est, alive_j)
         x_j, alive_j = o["x"], o["alive"]
         if bar is not None:
             bar.update(int(live[:R_real].sum()))
@@ -359,4 +371,5 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
                     failed=failed[sl], exit_time=np.where(failed, game.t0 + exit_step * game.dt, np.nan)[sl],
                     trajectories=traj[sl], agent_cost=agent_cost[sl], adversary_energy=energy[sl],
                     game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds,
-                    extra=dict(compile_seconds=compile_seconds))
+                    extra=dict(compile_seconds=compile_seconds, importance=bool(warm is not None),
+                               fallbacks=fallbacks[sl].tolist() if warm is not None else None))

@@ -517,7 +517,11 @@ class WarmStart:
     iterations: refinement iterations at each decision's state before the
         estimate (each one more rollout of ``refine_samples`` paths; 0 = none).
     refine_samples: paths per refinement iteration (default: the decision's ``samples``).
-    step: step size ``β ∈ (0, 1]`` of the update ``α ← α + β (α_CE − α)``.
+    step: step size ``β ∈ (0, 1]`` of the update ``α ← α + β (α_CE − α)``; ``1`` is the plain
+        cross-entropy update.  In a closed loop the proposal is updated once per decision from
+        one batch, and ``0.5`` (the default) averages that noise: on the unicycle (4 runs x 25
+        decisions, 1e4 samples) the median ESS was 7765 with 0.5 against 5516 with 1.0 (plain: 610),
+        with no fallbacks against 3.  For refinement iterations at one state ``1`` converges faster.
     smooth: half-width (steps) of a moving window over which the weighted noise
         sums are pooled before normalising (0 = per step); trades noise for bias.
     replay: paths per run resampled from the weights and replayed for the update.
@@ -542,7 +546,7 @@ class WarmStart:
         state = warm.shift(state)
     """
 
-    def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 1.0, smooth: int = 5,
+    def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 0.5, smooth: int = 5,
                  replay: int = 1024, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3):
         if not 0 < step <= 1:
             raise ValueError(f"step must be in (0, 1], got {step}")
