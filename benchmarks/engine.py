@@ -23,11 +23,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+# isort: off
+import saddlepath as sp  # noqa: E402  (before jax: one host device per core)
 import jax  # noqa: E402
+# isort: on
 import numpy as np  # noqa: E402
 from numpy_reference import pursuit_evasion_rollout, unicycle_rollout  # noqa: E402
 
-import saddlepath as sp  # noqa: E402  (before jax: host devices)
 from saddlepath.estimator import get_estimator  # noqa: E402
 from saddlepath.rollout import EngineOptions  # noqa: E402
 

@@ -15,10 +15,16 @@ import sys as _sys
 
 def _configure_host_devices() -> None:
     setting = _os.environ.get("SADDLEPATH_HOST_DEVICES", "auto")
-    if setting == "off" or "jax" in _sys.modules:
-        return
     flags = _os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
+    if setting == "off" or "xla_force_host_platform_device_count" in flags:
+        return
+    if "jax" in _sys.modules:
+        if (_os.cpu_count() or 1) > 1:
+            import warnings
+
+            warnings.warn("jax was imported before saddlepath, so XLA has one CPU device and the engine uses one "
+                          "core; import saddlepath first, or set XLA_FLAGS=--xla_force_host_platform_device_count=N",
+                          RuntimeWarning, stacklevel=3)
         return
     count = _os.cpu_count() or 1 if setting == "auto" else int(setting)
     if count > 1:
