@@ -29,7 +29,7 @@ from . import random as sprandom
 from .game import Game
 from .rollout import EngineOptions, build_rollout, device_count, dtype_of
 
-__all__ = ["Solution", "solve", "Estimator", "get_estimator", "DEGENERATE_ESS", "trace_count"]
+__all__ = ["Solution", "solve", "Estimator", "get_estimator", "batch_paths", "DEGENERATE_ESS", "trace_count"]
 
 #: below this effective sample size a Solution is flagged ``degenerate``
 DEGENERATE_ESS = 10.0
@@ -104,6 +104,26 @@ def weighted_stats(logw, eps0, valid):
     return log_xi, rel_se, ess, m, cov
 
 
+def batch_paths(x, run_ids, active, samples: int, padded: int):
+    """The engine's inputs for ``samples`` paths from each run's state, padded to ``padded`` paths.
+
+    Path ``i`` of run ``r`` gets the id ``run_ids[r]·samples + i`` (its noise stream);
+    padding paths are marked invalid.  Returns ``(x (P, n), ids, valid, group)``."""
+    runs = x.shape[0]
+    xs = jnp.repeat(x, samples, axis=0)
+    ids = (run_ids.astype(jnp.uint32)[:, None] * jnp.uint32(samples)
+           + jnp.arange(samples, dtype=jnp.uint32)[None, :]).reshape(-1)
+    valid = jnp.repeat(active, samples)
+    group = jnp.repeat(jnp.arange(runs, dtype=jnp.int32), samples)
+    pad = padded - runs * samples
+    if pad:
+        xs = jnp.concatenate([xs, jnp.repeat(xs[:1], pad, axis=0)])
+        ids = jnp.concatenate([ids, jnp.zeros(pad, jnp.uint32)])
+        valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
+        group = jnp.concatenate([group, jnp.zeros(pad, jnp.int32)])
+    return xs, ids, valid, group
+
+
 class Estimator:
     """A compiled estimator for one game, batch shape and engine options.
 
@@ -151,17 +171,7 @@ class Estimator:
         def run(x, k0, run_ids, active, key, alpha):
             _TRACES["count"] += 1
             x = x.astype(dt_)
-            xs = jnp.repeat(x, samples, axis=0)
-            ids = (run_ids.astype(jnp.uint32)[:, None] * jnp.uint32(samples)
-                   + jnp.arange(samples, dtype=jnp.uint32)[None, :]).reshape(-1)
-            valid = jnp.repeat(active, samples)
-            group = jnp.repeat(jnp.arange(runs, dtype=jnp.int32), samples)
-            pad = P_pad - P
-            if pad:
-                xs = jnp.concatenate([xs, jnp.repeat(xs[:1], pad, axis=0)])
-                ids = jnp.concatenate([ids, jnp.zeros(pad, jnp.uint32)])
-                valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
-                group = jnp.concatenate([group, jnp.zeros(pad, jnp.int32)])
+            xs, ids, valid, group = batch_paths(x, run_ids, active, samples, P_pad)
             o = rollout(xs, valid, ids, k0, key, alpha, group)
             sl = slice(0, P)
             cost = o.cost[sl].reshape(runs, samples)

@@ -81,9 +81,9 @@ import numpy as np
 from jax import lax
 
 from . import random as sprandom
-from .estimator import DEGENERATE_ESS, Solution, get_estimator, solution_from
+from .estimator import DEGENERATE_ESS, Solution, batch_paths, get_estimator, solution_from
 from .game import Game
-from .rollout import EngineOptions, build_rollout, device_count, dtype_of
+from .rollout import EngineOptions, bridge_crossing_probability, build_rollout, device_count, dtype_of
 
 __all__ = [
     "Proposal",
@@ -321,16 +321,7 @@ class _Kernel:
 
         def weights(x, k0, run_ids, active, key, alpha):
             x = x.astype(dt_)
-            xs = jnp.repeat(x, S, axis=0)
-            ids = ids_of(run_ids).reshape(-1)
-            valid = jnp.repeat(active, S)
-            group = jnp.repeat(jnp.arange(R, dtype=jnp.int32), S)
-            pad = P_pad - P
-            if pad:
-                xs = jnp.concatenate([xs, jnp.repeat(xs[:1], pad, axis=0)])
-                ids = jnp.concatenate([ids, jnp.zeros(pad, jnp.uint32)])
-                valid = jnp.concatenate([valid, jnp.zeros(pad, bool)])
-                group = jnp.concatenate([group, jnp.zeros(pad, jnp.int32)])
+            xs, ids, valid, group = batch_paths(x, run_ids, active, S, P_pad)
             o = rollout(xs, valid, ids, k0, key, alpha.astype(dt_), group)
             ok = (valid & o.finite)[:P].reshape(R, S)
             logw = jnp.where(ok, -o.cost[:P].reshape(R, S) / lam + o.log_lr[:P].reshape(R, S), -jnp.inf)
@@ -389,9 +380,7 @@ class _Kernel:
                 m1, g1 = sdf_vg(xn)
                 out = ~(m1 > 0)
                 if use_bridge:
-                    sd = jnp.sum((Sg.T @ gk) ** 2)
-                    expo = -2.0 * jnp.maximum(mk, 0.0) * jnp.maximum(m1, 0.0) / jnp.maximum(sd * dt, 1e-30)
-                    out = out | (u < jnp.where(sd > 0, jnp.exp(expo), 0.0))
+                    out = out | (u < bridge_crossing_probability(mk, m1, gk, Sg.T, dt))
                 return (jnp.where(live, xn, xk), live & ~out, jnp.where(live, m1, mk), jnp.where(live, g1, gk),
                         jnp.where(live, V1(xk, tk) * dt, 0.0), jnp.where(live, dlr, 0.0))
 
