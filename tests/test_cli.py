@@ -107,3 +107,17 @@ def test_resume_after_a_killed_process(tmp_path):
     assert _strip(a) == _strip(b)
     if killed:
         assert n_before < 6
+
+
+def test_report_only_rebuilds_from_stored_runs(tmp_path):
+    out = tmp_path / "exp"
+    assert _experiment(out) == 0
+    ref = json.loads((out / "results.json").read_text())
+    lines = (out / "runs.jsonl").read_text().splitlines()
+    (out / "runs.jsonl").write_text("\n".join(lines[:3]) + "\n")
+    (out / "results.json").unlink()
+    assert _experiment(out, "--report-only") == 0
+    got = json.loads((out / "results.json").read_text())
+    assert got["series"]["pe"]["runs"] == 3
+    assert got["series"]["pe"]["failed"] == ref["series"]["pe"]["failed"][:3]
+    assert (out / "runs.jsonl").read_text().count("\n") == 3  # nothing simulated, nothing deleted

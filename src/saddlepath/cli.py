@@ -96,6 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=None, help="closed-loop runs per series (default: the paper's)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted experiment in --out")
     p.add_argument("--batch", type=int, default=10, help="runs per saved batch (default 10)")
+    p.add_argument("--report-only", action="store_true",
+                   help="simulate nothing: rebuild results.json and figures from the runs stored in --out so far")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_common(p)
 
@@ -123,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.name not in EXPERIMENTS:
             raise SystemExit(f"unknown experiment {args.name!r}; choose one of {sorted(EXPERIMENTS)}")
         s = Settings(out=args.out, runs=args.runs, samples=args.samples, seed=args.seed, resume=args.resume,
-                     progress=not args.no_progress, bridge=not args.no_bridge, overrides=overrides, batch=args.batch)
+                     progress=not args.no_progress, bridge=not args.no_bridge, overrides=overrides, batch=args.batch,
+                     report_only=args.report_only)
         res = run_experiment(args.name, s)
         if args.json:
             print(json.dumps(res, indent=2, default=str))

@@ -27,6 +27,7 @@ class Settings:
     bridge: bool = True
     overrides: dict | None = None
     batch: int = 10
+    report_only: bool = False  #: rebuild results and figures from the stored runs, simulate nothing
 
     def get(self, name: str, default):
         v = getattr(self, name)

@@ -39,13 +39,13 @@ def _pe(s: Settings, **defaults):
 def paper_exp1(s: Settings) -> dict:
     """Experiment 1: η = 0.67, γ² ∈ {2, 7}, runs under (u*, v*) (paper: P_fail 0.90 and 0.64)."""
     runs, samples = s.get("runs", 100), s.get("samples", 10_000)
-    store = RunStore(s.out, s.resume)
+    store = RunStore(s.out, s.resume or s.report_only)
     res = dict(experiment="paper-exp1", runs=runs, samples=samples, series={})
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
     for ax, g2 in zip(axes, (2.0, 7.0)):
         game = _unicycle(s, gamma2=g2, eta=0.67)
         ro = run_series(store, f"gamma2={g2:g}", game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed,
-                        bridge=s.bridge, progress=s.progress, batch=s.batch)
+                        bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only)
         key = f"exp1_gamma2_{g2:g}"
         res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key], lam=game.lam)
         plotting.plot_unicycle_runs(ax, ro, title=f"$\\gamma^2$ = {g2:g}, $\\eta$ = 0.67 (paper: {PAPER[key]:.2f})")
@@ -58,7 +58,7 @@ def paper_exp1(s: Settings) -> dict:
 def paper_exp2(s: Settings) -> dict:
     """Experiment 2: γ² = 3, η = 1: aware agent (u*, v*) vs unaware agent (ũ*, v*) (paper: 0.23 vs 0.65)."""
     runs, samples = s.get("runs", 100), s.get("samples", 10_000)
-    store = RunStore(s.out, s.resume)
+    store = RunStore(s.out, s.resume or s.report_only)
     game = _unicycle(s, gamma2=3.0, eta=1.0)
     res = dict(experiment="paper-exp2", runs=runs, samples=samples, lam=game.lam,
                lam_unaware=game.without_adversary().lam, series={})
@@ -66,7 +66,7 @@ def paper_exp2(s: Settings) -> dict:
     for ax, (key, agent, title) in zip(axes, (("exp2_aware", "saddle", "(a) agent aware of the adversary"),
                                               ("exp2_unaware", "unaware", "(b) agent unaware of the adversary"))):
         ro = run_series(store, key, game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed, agent=agent,
-                        adversary="saddle", bridge=s.bridge, progress=s.progress, batch=s.batch)
+                        adversary="saddle", bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only)
         res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key])
         plotting.plot_unicycle_runs(ax, ro, title=f"{title} (paper: {PAPER[key]:.2f})")
     res["figures"] = [_save(fig, s, "paper_exp2.png")]
@@ -78,10 +78,10 @@ def paper_exp2(s: Settings) -> dict:
 def pe_trajectories(s: Settings) -> dict:
     """Pursuit–evasion: one escaping and one captured run under (u*, v*)."""
     runs, samples = s.get("runs", 20), s.get("samples", 10_000)
-    store = RunStore(s.out, s.resume)
+    store = RunStore(s.out, s.resume or s.report_only)
     game = _pe(s)
     ro = run_series(store, "pe", game, PE_X0, runs=runs, samples=samples, seed=s.seed, bridge=s.bridge,
-                    progress=s.progress, batch=s.batch)
+                    progress=s.progress, batch=s.batch, report_only=s.report_only)
     esc = np.nonzero(~ro.failed)[0]
     cap = np.nonzero(ro.failed)[0]
     chosen, flags = [], []
@@ -108,14 +108,14 @@ PE_RV = (1.1, 1.25, 1.5, 2.0, 3.0)
 def pe_rv_sweep(s: Settings) -> dict:
     """Pursuit–evasion: P_fail of the evader against r_v (400 runs per point in the paper)."""
     runs, samples = s.get("runs", 400), s.get("samples", 10_000)
-    store = RunStore(s.out, s.resume)
+    store = RunStore(s.out, s.resume or s.report_only)
     rvs = tuple((s.overrides or {}).pop("rv", PE_RV)) if s.overrides else PE_RV
     res = dict(experiment="pe-rv-sweep", runs=runs, samples=samples, r_v=list(rvs), series={})
     ps, cis = [], []
     for rv in rvs:
         game = _pe(s, rv2=rv * rv)
         ro = run_series(store, f"rv={rv:g}", game, PE_X0, runs=runs, samples=samples, seed=s.seed, bridge=s.bridge,
-                        progress=s.progress, batch=s.batch)
+                        progress=s.progress, batch=s.batch, report_only=s.report_only)
         res["series"][f"rv={rv:g}"] = dict(series_summary(ro), lam=game.lam)
         ps.append(ro.failure_probability)
         cis.append(ro.ci)
@@ -135,7 +135,7 @@ def theorem3(s: Settings) -> dict:
     """Theorem 3 (disturbance attenuation): against adversaries of bounded energy δ,
     E[φ + ∫(½uᵀu + V)] ≤ E*[…] + (γ²/2)(δ − δ_γ), checked with Monte Carlo errors."""
     runs, samples = s.get("runs", 100), s.get("samples", 10_000)
-    store = RunStore(s.out, s.resume)
+    store = RunStore(s.out, s.resume or s.report_only)
     game = _unicycle(s, gamma2=3.0, eta=1.0)
     g2 = float(game.params["gamma2"])
     rng = np.random.default_rng(s.seed + 17)
@@ -158,7 +158,7 @@ def theorem3(s: Settings) -> dict:
     rows = {}
     for name, adv in adversaries:
         ro = run_series(store, name, game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed, adversary=adv,
-                        bridge=s.bridge, progress=s.progress, batch=s.batch)
+                        bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only)
         rows[name] = ro
     star = rows["saddle"]
     perf_star = float(np.mean(star.agent_cost))

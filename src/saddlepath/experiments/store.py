@@ -53,9 +53,16 @@ class RunStore:
 
 def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, samples: int, seed: int,
                agent="saddle", adversary="saddle", bridge: bool = True, progress: bool = True,
-               batch: int = 10, importance: bool = False) -> Rollouts:
-    """Simulate (or resume) one series of runs and return it rebuilt from the store."""
+               batch: int = 10, importance: bool = False, report_only: bool = False) -> Rollouts:
+    """Simulate (or resume) one series of runs and return it rebuilt from the store.
+
+    With ``report_only`` nothing is simulated: the series is rebuilt from the runs already
+    stored (the progress of an unfinished experiment; its ``runs`` says how many)."""
     done = store.done(series)
+    if report_only:
+        runs = len([r for r in done if r < runs])
+        if runs == 0:
+            raise ValueError(f"no stored runs for series {series!r} in {store.path}")
     meta_seconds = sum(r.get("seconds", 0.0) for r in done.values())
     todo = [r for r in range(runs) if r not in done]
     parts_seconds = []
@@ -69,11 +76,11 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
         parts_seconds.append(part.seconds)
         store.append(series, recs)
 
-    if todo:
+    if todo and not report_only:
         simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary, bridge=bridge,
                  progress=progress, batch=batch, on_batch=on_batch, skip=[r for r in range(runs) if r in done],
                  importance=importance)
-    records = [store.done(series)[r] for r in range(runs)]
+    records = [store.done(series)[r] for r in sorted(store.done(series)) if r < runs][:runs]
     from ..policies import as_policy
 
     meta = dict(game=game.describe(), samples=samples, seed=seed, agent=as_policy(agent, "agent").name,
