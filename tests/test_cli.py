@@ -69,13 +69,21 @@ def test_resume_after_interruption_equals_uninterrupted(tmp_path):
     assert _experiment(full) == 0
     ref = json.loads((full / "results.json").read_text())
     lines = (full / "runs.jsonl").read_text().splitlines()
-    assert len(lines) == 4
+    meta = [ln for ln in lines if '"meta"' in ln]
+    runs = [ln for ln in lines if '"meta"' not in ln]
+    assert len(meta) == 1 and len(runs) == 4
     # an interruption: two runs written, the third cut in the middle of its line
     cut.mkdir()
-    (cut / "runs.jsonl").write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    (cut / "runs.jsonl").write_text("\n".join(meta + runs[:2]) + "\n" + runs[2][: len(runs[2]) // 2])
     assert _experiment(cut, "--resume") == 0
     got = json.loads((cut / "results.json").read_text())
     assert _strip(got) == _strip(ref)
+    # the store on disk is whole again: a report from it alone gives the same results
+    assert _experiment(cut, "--report-only") == 0
+    assert _strip(json.loads((cut / "results.json").read_text())) == _strip(ref)
+    # resuming with other settings is refused rather than mixing runs
+    assert main(["experiment", "pe-trajectories", "--out", str(cut), "--runs", "4", "--batch", "1", "--resume",
+                 "--samples", "128", "--set", "T=0.3", "--set", "rho=0.25", "--no-progress"]) == 2
     # without --resume the folder starts afresh (and gives the same result again)
     assert _experiment(cut) == 0
     assert _strip(json.loads((cut / "results.json").read_text())) == _strip(ref)
@@ -97,7 +105,7 @@ def test_resume_after_a_killed_process(tmp_path):
     if killed:
         proc.send_signal(signal.SIGKILL)
     proc.wait()
-    n_before = runs.read_text().count("\n")
+    n_before = sum('"meta"' not in ln for ln in runs.read_text().splitlines())
     assert subprocess.run([*cmd, "--resume"], capture_output=True).returncode == 0
     ref = tmp_path / "ref"
     cmd_ref = [c if c != str(out) else str(ref) for c in cmd]
@@ -114,10 +122,10 @@ def test_report_only_rebuilds_from_stored_runs(tmp_path):
     assert _experiment(out) == 0
     ref = json.loads((out / "results.json").read_text())
     lines = (out / "runs.jsonl").read_text().splitlines()
-    (out / "runs.jsonl").write_text("\n".join(lines[:3]) + "\n")
+    (out / "runs.jsonl").write_text("\n".join(lines[:4]) + "\n")  # the settings line and 3 runs
     (out / "results.json").unlink()
     assert _experiment(out, "--report-only") == 0
     got = json.loads((out / "results.json").read_text())
     assert got["series"]["pe"]["runs"] == 3
     assert got["series"]["pe"]["failed"] == ref["series"]["pe"]["failed"][:3]
-    assert (out / "runs.jsonl").read_text().count("\n") == 3  # nothing simulated, nothing deleted
+    assert (out / "runs.jsonl").read_text().count("\n") == 4  # nothing simulated, nothing deleted

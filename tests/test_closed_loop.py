@@ -64,8 +64,11 @@ def test_exit_time_and_costs_are_recorded():
     dur = np.where(f, ro.exit_time, 0.5)
     assert np.allclose(ro.agent_cost, 0.125 * dur + np.where(f, 1.0, 0.0), atol=1e-5)
     assert np.all(ro.adversary_energy == 0)
-    # trajectories start at x0 and the failed ones end outside the safe set (or bridge-crossed)
+    # trajectories start at x0 and stay frozen at the exit state after a run ends
     assert np.all(ro.trajectories[:, 0, 0] == 0.5)
+    for i in np.nonzero(f)[0]:
+        end = int(round(ro.exit_time[i] / 0.05))
+        assert np.all(ro.trajectories[i, end:] == ro.trajectories[i, end])
     lo, hi = ro.ci
     assert lo <= ro.failure_probability <= hi
 

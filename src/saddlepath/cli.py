@@ -127,7 +127,15 @@ def main(argv: list[str] | None = None) -> int:
         s = Settings(out=args.out, runs=args.runs, samples=args.samples, seed=args.seed, resume=args.resume,
                      progress=not args.no_progress, bridge=not args.no_bridge, overrides=overrides, batch=args.batch,
                      report_only=args.report_only)
-        res = run_experiment(args.name, s)
+        for name in ("runs", "samples", "batch"):
+            v = getattr(args, name)
+            if v is not None and v < 1:
+                raise SystemExit(f"--{name} must be a positive integer, got {v}")
+        try:
+            res = run_experiment(args.name, s)
+        except (ValueError, TypeError, FloatingPointError) as e:
+            print(f"saddlepath: error: {e}", file=sys.stderr)
+            return 2
         if args.json:
             print(json.dumps(res, indent=2, default=str))
         else:
@@ -145,10 +153,14 @@ def main(argv: list[str] | None = None) -> int:
     from . import examples
     from .estimator import solve
 
-    game = _game(args.example, overrides)
+    for name in ("runs", "samples", "batch"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            raise SystemExit(f"--{name} must be a positive integer, got {v}")
     x = args.x if args.x is not None else examples.START[args.example]
-    samples = args.samples or 10_000
+    samples = args.samples if args.samples is not None else 10_000
     try:
+        game = _game(args.example, overrides)
         if args.command == "solve":
             sol = solve(game, x, t=args.t, samples=samples, seed=args.seed, bridge=not args.no_bridge, dtype=args.dtype)
             print(json.dumps(sol.to_dict(), indent=2) if args.json else sol)

@@ -7,7 +7,8 @@ Euler–Maruyama step with its own independent noise, and a run stops when it
 leaves the safe set (the same bridge-corrected rule as the estimator) or at
 ``T``.  All runs of a batch advance together in one compiled step; a run's
 randomness depends only on ``(seed, run index)``, so results do not depend on
-the batch size and an interrupted experiment can resume exactly.
+the batch size (up to floating-point rounding), and an interrupted experiment,
+which re-forms the same batches of run indices, resumes exactly.
 """
 
 from __future__ import annotations
@@ -164,16 +165,23 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         ad = Zero()
     if int(runs) < 1 or int(samples) < 2:
         raise ValueError(f"need runs >= 1 and samples >= 2, got runs={runs}, samples={samples}")
-    todo = [r for r in range(int(runs)) if r not in set(skip)]
+    skip = set(int(r) for r in skip)
+    todo = [r for r in range(int(runs)) if r not in skip]
     if batch is None:
-        batch = max(1, min(len(todo) or 1, 2_000_000 // int(samples)))
+        batch = max(1, min(int(runs), 2_000_000 // int(samples)))
+    if int(batch) < 1:
+        raise ValueError(f"batch must be at least 1, got {batch}")
     parts = []
     t_all = time.perf_counter()
     bar = _progress(progress, total=len(todo) * game.steps, desc=f"{game.name}: {len(todo)} runs")
-    for start in range(0, len(todo), batch):
-        ids = todo[start:start + batch]
-        part = simulate_runs(game, x0, ids, int(samples), seed, ag, ad, bridge=bridge, dtype=dtype,
-                             importance=importance, bar=bar, pad_to=batch)
+    # fixed blocks of run indices, whatever was skipped: a resumed experiment simulates every
+    # run in the same batch (same shapes, same positions) as an uninterrupted one
+    for start in range(0, int(runs), batch):
+        block = list(range(start, min(start + batch, int(runs))))
+        if all(r in skip for r in block):
+            continue
+        part = simulate_runs(game, x0, block, int(samples), seed, ag, ad, bridge=bridge, dtype=dtype,
+                             importance=importance, bar=bar, pad_to=batch, skip=skip)
         parts.append(part)
         if on_batch is not None:
             on_batch(part)
@@ -268,7 +276,8 @@ def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, impo
         energy = jnp.sum(v * v, axis=-1) * dt
         finite = (jnp.all(jnp.isfinite(xn), axis=-1) & jnp.all(jnp.isfinite(u), axis=-1)
                   & jnp.all(jnp.isfinite(v), axis=-1))
-        ess = res.get("ess", jnp.full(x.shape[0], jnp.nan, dt_))
+        # the ESS of the weights behind the agent's decision (the unaware agent has its own λ)
+        ess = res.get("ess_unaware" if isinstance(ag, Unaware) else "ess", jnp.full(x.shape[0], jnp.nan, dt_))
         nonfinite = res.get("nonfinite", jnp.zeros(x.shape[0], jnp.int32))
         xn = jnp.where(alive[:, None], xn, x)
         return dict(x=xn, alive=alive & ~out, exited_now=alive & out, running=(ctrl + V) * dt,
@@ -279,12 +288,15 @@ def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, impo
     return out
 
 
-_RES_KEYS = ("u", "v", "u_unaware", "ess", "nonfinite")
+_RES_KEYS = ("u", "v", "u_unaware", "ess", "ess_unaware", "nonfinite")
 
 
 def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: int, ag, ad, *, bridge: bool = True,
-                  dtype: str = "float32", importance: bool = False, bar=None, pad_to: int | None = None) -> Rollouts:
-    """Simulate the given run indices together (one compiled batch); see :func:`simulate`."""
+                  dtype: str = "float32", importance: bool = False, bar=None, pad_to: int | None = None,
+                  skip: set | frozenset = frozenset()) -> Rollouts:
+    """Simulate the given run indices together (one compiled batch); see :func:`simulate`.
+
+    Runs in ``skip`` keep their slot in the batch but are not simulated or returned."""
     opts = EngineOptions(bridge=bool(bridge), dtype=dtype)
     R_real = len(run_ids)
     R = max(R_real, pad_to or R_real)
@@ -294,7 +306,8 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     ids = np.zeros(R, np.uint32)
     ids[:R_real] = run_ids
     alive = np.zeros(R, bool)
-    alive[:R_real] = True
+    alive[:R_real] = [r not in skip for r in run_ids]
+    keep = alive[:R_real].copy()
     x = np.repeat(np.asarray(x0, float)[None], R, axis=0)
     traj = np.zeros((R, N + 1, n), np.float32)
     traj[:, 0] = x
@@ -355,6 +368,7 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
             bar.set_postfix(t=f"{game.t0 + (k + 1) * game.dt:.2f}", alive=int(np.asarray(h["alive"])[:R_real].sum()))
         if not np.any(h["alive"]):
             break
+    traj[:, k + 2:] = traj[:, k + 1:k + 2]  # frozen after the end, also past an early stop
     seconds = time.perf_counter() - t_start
     # the first step includes compilation when this batch shape is new; report it apart
     warm_key = (id(game), R, samples, ag, ad, opts, importance)
@@ -365,7 +379,9 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     psi = np.asarray(jax.vmap(game.terminal_cost)(jnp.asarray(xf, dt_)), float)
     phi = np.where(failed, float(game.eta), psi)
     agent_cost = running + phi
-    sl = slice(0, R_real)
+    sl = np.nonzero(keep)[0]
+    run_ids = np.asarray(run_ids, int)[sl]
+    R_real = int(sl.size)
     return Rollouts(game=game.describe(), runs=R_real, samples=samples, seed=seed, agent=_policy_name(ag),
                     adversary=_policy_name(ad), bridge=bool(bridge), run_ids=np.asarray(run_ids, int),
                     failed=failed[sl], exit_time=np.where(failed, game.t0 + exit_step * game.dt, np.nan)[sl],

@@ -204,7 +204,7 @@ class Estimator:
                        exit_fraction=jnp.sum(exited & valid_rs, axis=1) / jnp.maximum(jnp.sum(valid_rs, axis=1), 1),
                        nonfinite=jnp.sum(~finite & valid_rs, axis=1))
             if lam_u is not None:
-                lxu, _, essu, _, ((uu, uu_se),) = per_run(lam_u, [Aun])
+                _, _, essu, _, ((uu, uu_se),) = per_run(lam_u, [Aun])
                 res.update(u_unaware=uu, u_unaware_se=uu_se, ess_unaware=essu)
             return res
 

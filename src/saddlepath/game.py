@@ -35,7 +35,7 @@ class LinearizationError(ValueError):
     """Assumption 1 fails: no constant λ > 0 links the noise to the control costs."""
 
 
-def _as_fn(value, name: str, with_t: bool = True) -> tuple[Callable, np.ndarray | None]:
+def _as_fn(value, name: str) -> tuple[Callable, np.ndarray | None]:
     """Normalise a constant-or-callable field to ``fn(x, t)`` (and the constant, if any)."""
     if callable(value):
         return value, None
@@ -156,7 +156,7 @@ class Game:
             raise ValueError(f"safe_set uses coordinates {sorted(self.safe_set.coords)} but the state has dimension {n}")
 
         if Gv is None:
-            def Gv(x, t, _l=0):
+            def Gv(x, t):
                 return jnp.zeros((x.shape[0], 0), x.dtype)
         f = self.f if self.f is not None else (lambda x, t: jnp.zeros_like(x))
         V = self.V if self.V is not None else (lambda x, t: jnp.zeros((), x.dtype))

@@ -2,8 +2,11 @@
 
 Every number is a pure function of ``(key, path id, step, stream)``: a path's
 noise does not depend on how the batch is split across devices, on which paths
-were dropped after exiting, or on how many runs share a batch.  That is what
-makes results reproducible bit for bit across device counts and resumable runs.
+were dropped after exiting, or on how many runs share a batch.  Results are
+therefore the same across compaction (bit for bit, tested) and across device
+counts and batch sizes up to floating-point rounding of differently vectorized
+loops (tested to 1e-6); a resumed experiment re-forms the same batches, so it
+repeats an uninterrupted one exactly (tested).
 
 The hash is Chris Wellons' ``lowbias32`` (two multiply–xorshift rounds per
 call), applied twice per number; normals come from the quantile transform

@@ -24,16 +24,22 @@ PE_X0 = examples.START["pursuit-evasion"]
 PAPER = {"exp1_gamma2_2": 0.90, "exp1_gamma2_7": 0.64, "exp2_aware": 0.23, "exp2_unaware": 0.65}
 
 
+def _build(factory, s: Settings, fixed: tuple[str, ...], **defaults):
+    """The example with the experiment's own parameters and the user's ``--set`` overrides;
+    overriding a parameter the experiment fixes or sweeps is refused (it would mislabel results)."""
+    over = {k: v for k, v in (s.overrides or {}).items() if k != "rv"}
+    clash = sorted(set(over) & set(fixed))
+    if clash:
+        raise ValueError(f"--set {', '.join(clash)}: this experiment fixes or sweeps that parameter")
+    return factory(**dict(defaults, **over))
+
+
 def _unicycle(s: Settings, **defaults):
-    p = dict(defaults)
-    p.update(s.overrides or {})
-    return examples.unicycle(**p)
+    return _build(examples.unicycle, s, ("gamma2", "eta"), **defaults)
 
 
-def _pe(s: Settings, **defaults):
-    p = dict(defaults)
-    p.update(s.overrides or {})
-    return examples.pursuit_evasion(**p)
+def _pe(s: Settings, fixed: tuple[str, ...] = (), **defaults):
+    return _build(examples.pursuit_evasion, s, fixed, **defaults)
 
 
 def paper_exp1(s: Settings) -> dict:
@@ -109,11 +115,11 @@ def pe_rv_sweep(s: Settings) -> dict:
     """Pursuit–evasion: P_fail of the evader against r_v (400 runs per point in the paper)."""
     runs, samples = s.get("runs", 400), s.get("samples", 10_000)
     store = RunStore(s.out, s.resume or s.report_only)
-    rvs = tuple((s.overrides or {}).pop("rv", PE_RV)) if s.overrides else PE_RV
+    rvs = tuple(float(v) for v in np.atleast_1d((s.overrides or {}).get("rv", PE_RV)))
     res = dict(experiment="pe-rv-sweep", runs=runs, samples=samples, r_v=list(rvs), series={})
     ps, cis = [], []
     for rv in rvs:
-        game = _pe(s, rv2=rv * rv)
+        game = _pe(s, fixed=("rv2",), rv2=rv * rv)
         ro = run_series(store, f"rv={rv:g}", game, PE_X0, runs=runs, samples=samples, seed=s.seed, bridge=s.bridge,
                         progress=s.progress, batch=s.batch, report_only=s.report_only)
         res["series"][f"rv={rv:g}"] = dict(series_summary(ro), lam=game.lam)
@@ -168,14 +174,14 @@ def theorem3(s: Settings) -> dict:
         perf = float(np.mean(ro.agent_cost))
         delta = float(np.mean(ro.adversary_energy))
         bound = perf_star + g2 / 2 * (delta - delta_g)
-        # standard error of (bound − perf): independent series, so variances add
-        se = float(np.sqrt(np.var(ro.agent_cost, ddof=1) / ro.runs
-                           + np.var(star.agent_cost - g2 / 2 * star.adversary_energy, ddof=1) / star.runs
-                           + (g2 / 2) ** 2 * np.var(ro.adversary_energy, ddof=1) / ro.runs)) if name != "saddle" else 0.0
+        # margin = bound − perf = mean over runs of d_r; run r of every series uses the same noise keys
+        # (common random numbers), so the standard error is that of the paired differences
+        d = (star.agent_cost - g2 / 2 * star.adversary_energy) - (ro.agent_cost - g2 / 2 * ro.adversary_energy)
+        se = float(np.std(d, ddof=1) / np.sqrt(ro.runs)) if name != "saddle" else 0.0
         table[name] = dict(performance=perf, performance_stderr=float(np.std(ro.agent_cost, ddof=1) / np.sqrt(ro.runs)),
                            delta=delta, bound=bound, margin=bound - perf, margin_stderr=se,
-                           holds=bool(bound - perf > -2 * se), failure_probability=ro.failure_probability,
-                           ci=list(ro.ci))
+                           holds=None if name == "saddle" else bool(bound - perf >= -2 * se),
+                           failure_probability=ro.failure_probability, ci=list(ro.ci))
     fig, ax = plt.subplots(figsize=(6, 4))
     names = list(table)
     ax.errorbar(range(len(names)), [table[n]["performance"] for n in names],

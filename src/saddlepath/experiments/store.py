@@ -26,20 +26,40 @@ class RunStore:
         if not resume and self.path.exists():
             self.path.unlink()
         self._records: dict[str, dict[int, dict]] = {}
+        self._meta: dict[str, dict] = {}
         if self.path.exists():
-            with self.path.open() as fh:
-                for line in fh:
-                    line = line.strip()
-                    if not line:
-                        continue
-                    try:
-                        rec = json.loads(line)
-                    except json.JSONDecodeError:  # a line cut by the interruption
-                        continue
+            text = self.path.read_text()
+            if text and not text.endswith("\n"):
+                # a line cut by the interruption: drop it, so the next append starts a fresh line
+                text = text[: text.rfind("\n") + 1]
+                self.path.write_text(text)
+            for line in text.splitlines():
+                line = line.strip()
+                if not line:
+                    continue
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if "meta" in rec:
+                    self._meta[rec["series"]] = rec["meta"]
+                else:
                     self._records.setdefault(rec["series"], {})[int(rec["run"])] = rec
 
     def done(self, series: str) -> dict[int, dict]:
         return self._records.get(series, {})
+
+    def check_meta(self, series: str, meta: dict) -> None:
+        """Record the settings of a series, or refuse to mix runs made with other settings."""
+        old = self._meta.get(series)
+        if old is None:
+            self._meta[series] = meta
+            with self.path.open("a") as fh:
+                fh.write(json.dumps(dict(series=series, meta=meta)) + "\n")
+        elif json.loads(json.dumps(old)) != json.loads(json.dumps(meta)):
+            diff = sorted(k for k in set(old) | set(meta) if old.get(k) != meta.get(k))
+            raise ValueError(f"{self.path} holds runs of series {series!r} made with other settings (differing: "
+                             f"{', '.join(diff)}); use another --out, or drop --resume to start afresh")
 
     def append(self, series: str, records: list[dict]) -> None:
         with self.path.open("a") as fh:
@@ -57,35 +77,33 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
     """Simulate (or resume) one series of runs and return it rebuilt from the store.
 
     With ``report_only`` nothing is simulated: the series is rebuilt from the runs already
-    stored (the progress of an unfinished experiment; its ``runs`` says how many)."""
-    done = store.done(series)
-    if report_only:
-        runs = len([r for r in done if r < runs])
-        if runs == 0:
-            raise ValueError(f"no stored runs for series {series!r} in {store.path}")
-    meta_seconds = sum(r.get("seconds", 0.0) for r in done.values())
-    todo = [r for r in range(runs) if r not in done]
-    parts_seconds = []
-
-    def on_batch(part: Rollouts):
-        recs = part.run_records()
-        # wall time per run, compilation excluded (reported once per series in results.json)
-        per = (part.seconds - part.extra.get("compile_seconds", 0.0)) / max(part.runs, 1)
-        for r in recs:
-            r["seconds"] = per
-        parts_seconds.append(part.seconds)
-        store.append(series, recs)
-
-    if todo and not report_only:
-        simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary, bridge=bridge,
-                 progress=progress, batch=batch, on_batch=on_batch, skip=[r for r in range(runs) if r in done],
-                 importance=importance)
-    records = [store.done(series)[r] for r in sorted(store.done(series)) if r < runs][:runs]
+    stored with index below ``runs`` (the progress of an unfinished experiment)."""
     from ..policies import as_policy
 
-    meta = dict(game=game.describe(), samples=samples, seed=seed, agent=as_policy(agent, "agent").name,
-                adversary=as_policy(adversary, "adversary").name, bridge=bridge,
-                seconds=meta_seconds + sum(parts_seconds))
-    ro = Rollouts.from_records(records, meta, game.steps, game.n)
+    meta = dict(game=game.describe(), x0=[float(v) for v in x0], samples=int(samples), seed=int(seed),
+                agent=as_policy(agent, "agent").name, adversary=as_policy(adversary, "adversary").name,
+                bridge=bool(bridge), importance=bool(importance))
+    done = store.done(series)
+    if report_only:
+        if not any(r < runs for r in done):
+            raise ValueError(f"no stored runs for series {series!r} in {store.path}")
+    else:
+        store.check_meta(series, meta)
+
+        def on_batch(part: Rollouts):
+            recs = part.run_records()
+            # wall time per run, compilation excluded
+            per = (part.seconds - part.extra.get("compile_seconds", 0.0)) / max(part.runs, 1)
+            for r in recs:
+                r["seconds"] = per
+            store.append(series, recs)
+
+        if any(r not in done for r in range(runs)):
+            simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary,
+                     bridge=bridge, progress=progress, batch=batch, on_batch=on_batch,
+                     skip=[r for r in range(runs) if r in done], importance=importance)
+    stored = store.done(series)
+    records = [stored[r] for r in sorted(stored) if r < runs]
+    ro = Rollouts.from_records(records, dict(meta, seconds=0.0), game.steps, game.n)
     ro.seconds = float(sum(r.get("seconds", 0.0) for r in records))
     return ro
