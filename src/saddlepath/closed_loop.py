@@ -211,7 +211,8 @@ def _progress(enabled: bool, total: int, desc: str):
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True)
+    # disable=None: a bar on a terminal, nothing in a log file
+    return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True, disable=None)
 
 
 _STEPPERS: dict = {}
