@@ -27,7 +27,7 @@ import numpy as np
 
 from . import random as sprandom
 from .game import Game
-from .rollout import EngineOptions, build_rollout, device_count, dtype_of
+from .rollout import EngineOptions, build_rollout, dtype_of, padded_paths
 
 __all__ = ["Solution", "solve", "Estimator", "get_estimator", "batch_paths", "DEGENERATE_ESS", "trace_count"]
 
@@ -140,9 +140,8 @@ class Estimator:
         self.lam = game.lam
         self.lam_unaware = game.without_adversary().lam if unaware else None
         dt_ = dtype_of(opts.dtype)
-        ndev = device_count(opts)
         P = runs * samples
-        P_pad = -(-P // ndev) * ndev
+        P_pad = padded_paths(P, opts)
         self.paths = P_pad
         proposal = bool(proposal or feedback is not None)
         self.proposal = proposal

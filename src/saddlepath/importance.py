@@ -83,7 +83,7 @@ from jax import lax
 from . import random as sprandom
 from .estimator import DEGENERATE_ESS, Solution, batch_paths, get_estimator, solution_from
 from .game import Game
-from .rollout import EngineOptions, bridge_crossing_probability, build_rollout, device_count, dtype_of
+from .rollout import EngineOptions, bridge_crossing_probability, build_rollout, dtype_of, padded_paths
 
 __all__ = [
     "Proposal",
@@ -299,9 +299,8 @@ class _Kernel:
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
         dt_ = dtype_of(opts.dtype)
         self.dtype = dt_
-        ndev = device_count(opts)
         P = runs * samples
-        P_pad = -(-P // ndev) * ndev
+        P_pad = padded_paths(P, opts)
         K = int(replay)
         self.replay = K
         rollout = build_rollout(game, P_pad, opts, proposal=True)

@@ -38,7 +38,8 @@ from jax.sharding import Mesh, PartitionSpec
 from . import random as sprandom
 from .game import Game
 
-__all__ = ["EngineOptions", "RolloutOutput", "build_rollout", "bridge_crossing_probability", "device_count", "dtype_of"]
+__all__ = ["EngineOptions", "RolloutOutput", "build_rollout", "bridge_crossing_probability", "device_count", "dtype_of",
+           "padded_paths"]
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,12 @@ def _const_matvec(A: np.ndarray, v, dtype):
         terms = [float(A[i, j]) * v[j] for j in range(A.shape[1]) if A[i, j] != 0]
         rows.append(sum(terms[1:], terms[0]) if terms else jnp.zeros(v.shape[1:], dtype))
     return jnp.stack(rows)
+
+
+def padded_paths(paths: int, opts: EngineOptions) -> int:
+    """``paths`` rounded up to a multiple of the device count (the engine's batch size)."""
+    ndev = device_count(opts)
+    return -(-int(paths) // ndev) * ndev
 
 
 def _widths(P: int, opts: EngineOptions) -> list[int]:

@@ -73,6 +73,19 @@ def _default_half_width(game) -> float:
     return round(0.5 + 2.5 * sig * math.sqrt(float(game.T) - float(game.t0)), 1)
 
 
+def _setup(out_dir, game: Game | None, game_kw: dict, t: float | None, half_width: float | None):
+    """The shared preamble of the experiments: output folder, game, time, PDE box half-width."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    game = pe_game(**game_kw) if game is None else game
+    t = float(game.t0) if t is None else float(t)
+    hw = _default_half_width(game) if half_width is None else float(half_width)
+    return out, game, t, hw
+
+
 def _write_results(out_dir: Path, key: str, payload: dict) -> Path:
     path = out_dir / "results.json"
     data: dict = {}
@@ -144,16 +157,9 @@ def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | No
     dict
         The results written to ``results.json``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    game = pe_game(**game_kw) if game is None else game
-    t = float(game.t0) if t is None else float(t)
-    hw = _default_half_width(game) if half_width is None else float(half_width)
+    out, game, t, hw = _setup(out_dir, game, game_kw, t, half_width)
     N = int(round(2 * hw / h)) + 1
     bounds = [(-hw, hw)] * 2
     t_start = time.perf_counter()
@@ -266,16 +272,9 @@ def pde_compare(out_dir: str | Path, samples: int = 10_000, runs: int = 400, see
     dict
         The results written to ``results.json``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    game = pe_game(**game_kw) if game is None else game
-    t = float(game.t0) if t is None else float(t)
-    hw = _default_half_width(game) if half_width is None else float(half_width)
+    out, game, t, hw = _setup(out_dir, game, game_kw, t, half_width)
     t_start = time.perf_counter()
     fine, coarse = pde_pair(game, hw, h, time_steps)
     t_pde = time.perf_counter() - t_start
