@@ -70,14 +70,14 @@ def pooled(sols: list) -> dict:
 
 def part_start(game, x0, args) -> dict:
     S = args.samples
-    out = dict(samples=S, seeds=args.seeds)
+    out = dict(samples=S, seeds=args.seeds, defensive=args.defensive)
     t = time.perf_counter()
-    warm = WarmStart(iterations=args.iterations, step=1.0)
+    warm = WarmStart(iterations=args.iterations, step=1.0, defensive=args.defensive)
     state = warm.init(game, 1, samples=S)
     state = warm.refine(state, x0[None], 0, np.zeros(1, np.uint32), np.ones(1, bool), sprandom.derive_key(99))
     out["refine"] = dict(iterations=args.iterations, step=1.0, ess_per_iteration=state.history[-1]["refine_ess"][:, 0].tolist(),
                          seconds=time.perf_counter() - t)
-    prop = OpenLoop(state.alpha[0], start=0, min_ess=0)
+    prop = OpenLoop(state.alpha[0], start=0, min_ess=0, defensive=args.defensive)
     seeds = range(1000, 1000 + args.seeds)
     plain = [sp.solve(game, x0, samples=S, seed=s) for s in seeds]
     warmed = [sp.solve(game, x0, samples=S, seed=s, proposal=prop) for s in seeds]
@@ -86,7 +86,7 @@ def part_start(game, x0, args) -> dict:
     out["warm_pooled"] = pooled(warmed)
     # the plain estimator's ESS as estimated from the proposal's own samples (a free diagnostic)
     m = path_moments(game, x0[None], 0, np.zeros(1), np.ones(1, bool), sprandom.derive_key(1000, 0x501),
-                     state.alpha, S)
+                     state.alpha, S, defensive=args.defensive)
     out["warm_diagnostics_seed1000"] = dict(ess=float(m["ess"][0]), ess_plain_estimated=float(m["ess_plain"][0]),
                                             u_se=m["u_se"][0].tolist(), u_se_plain_estimated=m["u_se_plain"][0].tolist())
     P, W = out["plain"], out["warm"]
@@ -116,7 +116,7 @@ def part_closed_loop(game, x0, alpha0, args, iterations: int) -> dict:
     """Closed loop under the warm-started saddle point; the plain estimator evaluated at the same states."""
     R, S, D = args.runs, args.samples, args.decisions
     opts = EngineOptions()
-    warm = WarmStart(iterations=iterations, step=args.cl_step)
+    warm = WarmStart(iterations=iterations, step=args.cl_step, defensive=args.defensive)
     state = warm.init(game, R, samples=S, opts=opts, alpha=alpha0)
     plain = get_estimator(game, R, S, opts)
     x = np.tile(x0, (R, 1))
@@ -175,6 +175,8 @@ def main():
     ap.add_argument("--decisions", type=int, default=25, help="closed-loop decisions (0: skip part 2)")
     ap.add_argument("--cl-iterations", default="0", help="refinement iterations per closed-loop decision (list)")
     ap.add_argument("--cl-step", type=float, default=0.5, help="WarmStart step size in the closed loop")
+    ap.add_argument("--defensive", type=float, default=0.0,
+                    help="share of the paths drawn from the plain law (defensive mixture)")
     ap.add_argument("--T", type=float, default=10.0, help="unicycle horizon")
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()

@@ -50,6 +50,17 @@ def test_simulate_json_and_figure(tmp_path, capsys):
     assert fig.stat().st_size > 1000
 
 
+def test_simulate_importance_options(capsys):
+    assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--json", "--importance", "--defensive", "0.2",
+                 "--warmup", "1"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["importance"] is True and d["runs"] == 2
+    with pytest.raises(SystemExit, match="need --importance"):
+        main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--defensive", "0.2"])
+    assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--importance", "--defensive", "1.5"]) == 2
+    assert "defensive must be in [0, 1)" in capsys.readouterr().err
+
+
 def _experiment(out: Path, *extra: str):
     return main(["experiment", "pe-trajectories", "--out", str(out), "--runs", "4", "--batch", "1", *SMALL, *extra])
 

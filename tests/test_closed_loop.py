@@ -125,3 +125,25 @@ def test_importance_sampled_closed_loop_runs_and_is_reproducible():
     np.testing.assert_array_equal(a.trajectories, b.trajectories)
     assert a.extra["importance"] and len(a.extra["fallbacks"]) == 3
     assert np.all(np.isfinite(a.ess[:, 0])) and np.all(a.ess[:, 0] > 1)
+
+
+def test_noise_energy_of_estimated_controls():
+    """Gaussian game with a constant exact control u* = −c e₀ (no exit, ψ = c x₀, λ = σ²):
+    E[agent cost] = c x₀(0) − ½c²T for the exact policy; the played û adds its Monte Carlo
+    variance to the control energy, and ``agent_noise_energy`` (from the decisions' standard
+    errors) accounts for it: the corrected mean matches the closed form within 4 run-to-run SE,
+    the raw one does not (at 200 samples the noise energy is ~0.1, the SE ~0.02)."""
+    c, sig, T = 0.3, 0.5, 1.0
+    game = sp.Game(safe_set=sp.sets.Everywhere(), G_u=np.eye(2), Sigma=sig * np.eye(2), R_u=np.eye(2), eta=1.0,
+                   T=T, dt=0.02, psi=lambda x: c * x[0], state_dim=2)
+    ro = sp.simulate(game, [0.1, 0.0], runs=200, samples=200, seed=3, progress=False)
+    exact = c * 0.1 - 0.5 * c**2 * T
+    corrected = ro.agent_cost - ro.agent_noise_energy
+    se = np.std(corrected, ddof=1) / np.sqrt(ro.runs)
+    assert abs(corrected.mean() - exact) < 4 * se, (corrected.mean(), exact, se)
+    assert ro.agent_cost.mean() - exact > 4 * np.std(ro.agent_cost, ddof=1) / np.sqrt(ro.runs)
+    assert np.all(ro.adversary_noise_energy == 0)  # no adversary
+    rec = ro.run_records()[0]
+    back = sp.Rollouts.from_records([rec], dict(game=ro.game, samples=200, seed=3, agent="saddle", adversary="none",
+                                                bridge=True), game.steps, game.n)
+    assert back.agent_noise_energy[0] == pytest.approx(ro.agent_noise_energy[0])

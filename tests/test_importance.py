@@ -277,3 +277,84 @@ def test_warm_start_raises_ess_on_unicycle(uni):
         warm_ = path_moments(uni, x0, 0, ids, act, key, state.alpha, 10_000)
         assert warm_["ess"][0] > 5 * plain["ess"][0], (warm_["ess"], plain["ess"])
         assert np.all(warm_["u_se"] < plain["u_se"] / 2), (warm_["u_se"], plain["u_se"])
+
+
+# ------------------------------------------------------ defensive mixtures
+@pytest.mark.parametrize("case", [0, 2])
+def test_defensive_mixture_agrees_with_plain(case, request):
+    """A poor proposal mixed with the plain law (ρ = 0.3): still consistent, and every weight
+    ``dP/dQ_mix`` is bounded by ``1/ρ`` (checked on the per-path log likelihood ratios)."""
+    gname, start, alpha, _ = CASES[case]
+    game = request.getfixturevalue(gname)
+    x0 = np.array(START[start])
+    rho = 0.3
+    a = sp.solve(game, x0, samples=10_000, seed=140)
+    b = sp.solve(game, x0, samples=10_000, seed=141, proposal=OpenLoop(alpha, min_ess=0, defensive=rho))
+    poor = sp.solve(game, x0, samples=10_000, seed=141, proposal=OpenLoop(alpha, min_ess=0))
+    assert b.ess > poor.ess  # the plain share rescues part of the sample
+    for name, va, vb, sa, sb in [("xi", a.xi, b.xi, a.xi_stderr, b.xi_stderr),
+                                 ("J", a.value, b.value, a.value_stderr, b.value_stderr),
+                                 ("u", a.u, b.u, a.u_stderr, b.u_stderr), ("v", a.v, b.v, a.v_stderr, b.v_stderr)]:
+        ok, z = close(va, vb, sa, sb)
+        assert ok, (gname, name, va, vb, z)
+    est = get_estimator(game, 1, 10_000, EngineOptions(), proposal=True, defensive=rho)
+    seq = jnp.asarray(OpenLoop(alpha).sequence(game, 0)[None], jnp.float32)
+    res = est(jnp.asarray(x0[None], jnp.float32), 0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool),
+              jnp.uint32(sprandom.derive_key(3)), seq)
+    lr = np.asarray(res["log_lr"])
+    assert lr.shape == (1, 10_000) and np.all(lr <= -np.log(rho) + 1e-5)
+    assert np.all(np.isfinite(np.asarray(res["logw"])))
+
+
+def test_defensive_mixture_gaussian_and_update(gauss):
+    """Closed-form ξ and u* through a mixture of the optimal proposal and the plain law; one
+    cross-entropy update from a *wrong* proposal in a mixture lands on α* (the update must
+    discount the plain share's missing drift: the weighted mean increment is c̄α + inc)."""
+    x0, t = np.array([0.1, -0.2]), 0.2
+    a_star = np.array([-C * SIG / gauss.lam, 0.0])
+    sol = sp.solve(gauss, x0, t, samples=GS, seed=31, proposal=OpenLoop(a_star, defensive=0.25))
+    ok, z = close(sol.log_xi, gauss_log_xi(gauss, x0, t), sol.xi_stderr / sol.xi, 0.0)
+    assert ok, z
+    ok, z = close(sol.u, [-C, 0.0], sol.u_stderr, 0.0)
+    assert ok, z
+    # a large first-step drift: only the proposal-drawn paths' first increment contains α⁰√Δ
+    kick = np.zeros((gauss.steps, 2))
+    kick[20] = [5.0, -5.0]
+    sol = sp.solve(gauss, x0, t, samples=GS, seed=32, proposal=OpenLoop(kick, defensive=0.25))
+    ok, z = close(sol.u, [-C, 0.0], sol.u_stderr, 0.0)
+    assert ok, (sol.u, sol.u_stderr, z)
+    R = GR
+    x = np.zeros((R, 2))
+    warm = WarmStart(step=1.0, defensive=0.3)
+    state = warm.init(gauss, R, samples=GS, alpha=np.tile(-a_star, (gauss.steps, 1)))
+    key = sprandom.derive_key(1, 5)
+    run_ids, active = np.arange(R), np.ones(R, bool)
+    mom = path_moments(gauss, x, 0, run_ids, active, key, state.alpha, GS, defensive=0.3)
+    assert np.all(mom["replay_mismatch"] < 1e-4)
+    share = mom["dc"] / mom["den"]  # weight share of the proposal-drawn paths at each step
+    assert np.all((share > 0) & (share < 1))
+    state = warm.update(state, x, 0, run_ids, active, key)
+    for r in range(R):
+        var_k = (1.0 / mom["ess"][r] + mom["sq"][r] / mom["den"][r] ** 2) / gauss.dt
+        se_mean = np.sqrt(np.sum(var_k)) / gauss.steps
+        a = state.alpha[r]
+        assert abs(a[:, 0].mean() - a_star[0]) < Z * se_mean, (r, a[:, 0].mean(), a_star[0], se_mean)
+        assert abs(a[:, 1].mean()) < Z * se_mean
+
+
+def test_warm_start_warmup_runs_once(gauss):
+    R, S = GR, GS
+    warm = WarmStart(warmup=2, warmup_samples=500, defensive=0.1)
+    state = warm.init(gauss, R, samples=S)
+    x = np.zeros((R, 2))
+    run_ids, active = np.arange(R, dtype=np.uint32), np.ones(R, bool)
+    res, state = warm.decide(state, x, 0, run_ids, active, sprandom.derive_key(4, 0))
+    assert state.warmed and len(state.history) == 2 and state.history[0]["refine_ess"].shape == (2, R)
+    res, state = warm.decide(state, x, 1, run_ids, active, sprandom.derive_key(4, 1))
+    assert len(state.history) == 3 and "refine_ess" not in state.history[-1]
+    ok, z = close(res["u"], np.tile([-C, 0.0], (R, 1)), res["u_se"], 0.0)
+    assert ok, z
+    with pytest.raises(ValueError, match="defensive"):
+        WarmStart(defensive=1.0)
+    with pytest.raises(ValueError, match="warmup"):
+        WarmStart(warmup=-1)

@@ -43,6 +43,19 @@ def _overrides(items: list[str] | None) -> dict:
     return out
 
 
+def _importance(args):
+    """``simulate``'s ``importance`` argument from the command line."""
+    if not args.importance:
+        if args.defensive is not None or args.warmup:
+            raise SystemExit("--defensive and --warmup need --importance")
+        return False
+    from .closed_loop import DEFAULT_DEFENSIVE
+    from .importance import WarmStart
+
+    d = DEFAULT_DEFENSIVE if args.defensive is None else args.defensive
+    return WarmStart(defensive=d, warmup=args.warmup)
+
+
 def _game(name: str, overrides: dict):
     from . import examples
 
@@ -84,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agent", default="saddle", choices=("saddle", "unaware", "none"), help="agent policy")
     p.add_argument("--adversary", default="saddle", choices=("saddle", "none"), help="adversary policy")
     p.add_argument("--importance", action="store_true", help="warm-started importance sampling for the decisions")
+    p.add_argument("--defensive", type=float, default=None,
+                   help="with --importance: share of the paths drawn from the plain law (default 0.1)")
+    p.add_argument("--warmup", type=int, default=0,
+                   help="with --importance: refinement iterations at each run's first decision (default 0)")
     p.add_argument("--batch", type=int, default=None, help="runs advanced together per compiled step")
     p.add_argument("--figure", type=Path, default=None, help="write a PNG of the trajectories here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -169,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
 
         ro = simulate(game, x, runs=args.runs, samples=samples, seed=args.seed, agent=args.agent,
                       adversary=args.adversary, bridge=not args.no_bridge, batch=args.batch,
-                      progress=not args.no_progress, importance=args.importance)
+                      progress=not args.no_progress, importance=_importance(args))
     except (ValueError, FloatingPointError) as e:
         print(f"saddlepath: error: {e}", file=sys.stderr)
         return 2

@@ -55,6 +55,19 @@ class Rollouts:
     ess: np.ndarray  #: (runs, steps) effective sample size of each decision (NaN after the end)
     seconds: float = float("nan")  #: wall time of the simulation
     extra: dict = field(default_factory=dict)
+    #: ∫½ tr(R_u Var[û]) dt: the part of ``agent_cost``'s control energy that is the Monte Carlo
+    #: noise of the agent's estimated control (from the per-decision standard errors, diagonal
+    #: of R_u; 0 for a fixed policy; NaN where not recorded)
+    agent_noise_energy: np.ndarray | None = None
+    #: ∫ tr Var[v̂] dt: the same for ``adversary_energy``
+    adversary_noise_energy: np.ndarray | None = None
+
+    def __post_init__(self):
+        nan = np.full(int(self.runs), np.nan)
+        if self.agent_noise_energy is None:
+            self.agent_noise_energy = nan.copy()
+        if self.adversary_noise_energy is None:
+            self.adversary_noise_energy = nan.copy()
 
     @property
     def failure_probability(self) -> float:
@@ -73,6 +86,8 @@ class Rollouts:
                     mean_agent_cost=float(np.mean(self.agent_cost)),
                     mean_adversary_energy=float(np.mean(self.adversary_energy)),
                     mean_game_cost=float(np.mean(self.game_cost)),
+                    mean_agent_noise_energy=_num(np.mean(self.agent_noise_energy)) if self.runs else None,
+                    mean_adversary_noise_energy=_num(np.mean(self.adversary_noise_energy)) if self.runs else None,
                     median_ess=float(np.nanmedian(self.ess)) if np.isfinite(self.ess).any() else float("nan"),
                     seconds=self.seconds, seconds_per_run=self.seconds / max(self.runs, 1), **self.extra)
 
@@ -84,6 +99,8 @@ class Rollouts:
                             exit_time=None if np.isnan(self.exit_time[i]) else float(self.exit_time[i]),
                             agent_cost=float(self.agent_cost[i]), adversary_energy=float(self.adversary_energy[i]),
                             game_cost=float(self.game_cost[i]),
+                            agent_noise_energy=_num(self.agent_noise_energy[i]),
+                            adversary_noise_energy=_num(self.adversary_noise_energy[i]),
                             trajectory=_trim(self.trajectories[i]).tolist(),
                             ess=[None if not np.isfinite(e) else round(float(e), 2) for e in self.ess[i]]))
         return out
@@ -97,7 +114,8 @@ class Rollouts:
                         failed=cat("failed"), exit_time=cat("exit_time"), trajectories=cat("trajectories"),
                         agent_cost=cat("agent_cost"), adversary_energy=cat("adversary_energy"),
                         game_cost=cat("game_cost"), ess=cat("ess"), seconds=sum(p.seconds for p in parts),
-                        extra=first.extra)
+                        extra=first.extra, agent_noise_energy=cat("agent_noise_energy"),
+                        adversary_noise_energy=cat("adversary_noise_energy"))
 
     @staticmethod
     def from_records(records: Sequence[dict], meta: dict, steps: int, n: int) -> Rollouts:
@@ -112,6 +130,7 @@ class Rollouts:
             e = np.asarray([np.nan if z is None else z for z in r["ess"]], float)
             ess[i, : len(e)] = e
         get = lambda k: np.asarray([r[k] for r in records])  # noqa: E731
+        opt = lambda k: np.asarray([np.nan if r.get(k) is None else r[k] for r in records], float)  # noqa: E731
         return Rollouts(game=meta["game"], runs=R, samples=meta["samples"], seed=meta["seed"], agent=meta["agent"],
                         adversary=meta["adversary"], bridge=meta["bridge"], run_ids=get("run"),
                         failed=get("failed").astype(bool),
@@ -119,7 +138,12 @@ class Rollouts:
                         trajectories=traj, agent_cost=get("agent_cost").astype(float),
                         adversary_energy=get("adversary_energy").astype(float),
                         game_cost=get("game_cost").astype(float), ess=ess,
-                        seconds=float(meta.get("seconds", float("nan"))))
+                        seconds=float(meta.get("seconds", float("nan"))),
+                        agent_noise_energy=opt("agent_noise_energy"), adversary_noise_energy=opt("adversary_noise_energy"))
+
+
+def _num(v) -> float | None:
+    return None if not np.isfinite(v) else float(v)
 
 
 def _trim(traj: np.ndarray) -> np.ndarray:
@@ -135,7 +159,7 @@ def _policy_name(p) -> str:
 
 def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int = 0, agent="saddle",
              adversary="saddle", *, bridge: bool = True, dtype: str = "float32", batch: int | None = None,
-             importance: bool = False, progress: bool = True, on_batch: Callable | None = None,
+             importance=False, progress: bool = True, on_batch: Callable | None = None,
              skip: Sequence[int] = ()) -> Rollouts:
     """Play the game ``runs`` times from ``x0`` with online path-integral decisions.
 
@@ -152,13 +176,16 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
     bridge: Brownian-bridge exit correction for the estimator *and* the true system.
     batch: runs advanced together per compiled step (default: all, capped so
         that ``batch × samples <= 2·10⁶`` paths).
-    importance: warm-started importance sampling (:mod:`saddlepath.importance`).
+    importance: warm-started importance sampling (:mod:`saddlepath.importance`): ``True`` for the
+        default :class:`~saddlepath.importance.WarmStart` (step 0.5, defensive share
+        :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings.
     progress: show a progress bar over runs and steps.
     on_batch: called with each finished batch's :class:`Rollouts` (for
         incremental saving).
     skip: run indices already done (``--resume``); they are not simulated.
     """
     x0 = check_state(game, x0)
+    importance = warm_start_of(importance)
     ag = as_policy(agent, "agent")
     ad = as_policy(adversary, "adversary")
     if not game.has_adversary and not isinstance(ad, Zero):
@@ -192,7 +219,7 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
     out = Rollouts.concatenate(parts)
     out.seconds = time.perf_counter() - t_all
     out.extra = dict(compile_seconds=float(sum(p.extra.get("compile_seconds", 0.0) for p in parts)),
-                     importance=bool(importance))
+                     importance=importance is not None)
     if any(p.extra.get("fallbacks") is not None for p in parts):
         out.extra["fallbacks"] = [f for p in parts for f in (p.extra.get("fallbacks") or [0] * p.runs)]
     return out
@@ -217,6 +244,23 @@ def _progress(enabled: bool, total: int, desc: str):
 
 _STEPPERS: dict = {}
 _WARM: set = set()
+
+
+#: share of each decision's paths drawn from the plain law when ``simulate(importance=True)``
+DEFAULT_DEFENSIVE = 0.1
+
+
+def warm_start_of(importance):
+    """``None`` (plain estimator), or the :class:`~saddlepath.importance.WarmStart` that ``importance`` asks for."""
+    from .importance import WarmStart
+
+    if importance is None or importance is False:
+        return None
+    if importance is True:
+        return WarmStart(defensive=DEFAULT_DEFENSIVE)
+    if isinstance(importance, WarmStart):
+        return importance
+    raise TypeError(f"importance must be a bool or a saddlepath.importance.WarmStart, got {type(importance).__name__}")
 
 
 def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, importance: bool):
@@ -275,6 +319,18 @@ def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, impo
         ctrl = 0.5 * jnp.einsum("rm,mn,rn->r", u, Ru, u)
         adv_q = 0.5 * jnp.einsum("rl,lj,rj->r", v, Rv, v)
         energy = jnp.sum(v * v, axis=-1) * dt
+        # Monte Carlo noise energy of the estimated controls (per-decision standard errors)
+        zeros = jnp.zeros(x.shape[0], dt_)
+        if isinstance(ag, Saddle) and "u_se" in res:
+            u_noise = 0.5 * jnp.sum(jnp.diag(Ru)[None] * (ag.scale * res["u_se"].astype(dt_)) ** 2, axis=-1) * dt
+        elif isinstance(ag, Unaware) and "u_unaware_se" in res:
+            u_noise = 0.5 * jnp.sum(jnp.diag(Ru)[None] * res["u_unaware_se"].astype(dt_) ** 2, axis=-1) * dt
+        else:
+            u_noise = zeros
+        if isinstance(ad, Saddle) and "v_se" in res:
+            v_noise = jnp.sum((ad.scale * res["v_se"].astype(dt_)) ** 2, axis=-1) * dt
+        else:
+            v_noise = zeros
         finite = (jnp.all(jnp.isfinite(xn), axis=-1) & jnp.all(jnp.isfinite(u), axis=-1)
                   & jnp.all(jnp.isfinite(v), axis=-1))
         # the ESS of the weights behind the agent's decision (the unaware agent has its own λ)
@@ -282,18 +338,19 @@ def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, impo
         nonfinite = res.get("nonfinite", jnp.zeros(x.shape[0], jnp.int32))
         xn = jnp.where(alive[:, None], xn, x)
         return dict(x=xn, alive=alive & ~out, exited_now=alive & out, running=(ctrl + V) * dt,
-                    adv=adv_q * dt, energy=energy, ess=ess, finite=finite | ~alive, nonfinite=nonfinite)
+                    adv=adv_q * dt, energy=energy, u_noise=u_noise, v_noise=v_noise,
+                    ess=ess, finite=finite | ~alive, nonfinite=nonfinite)
 
     out = (est, jax.jit(advance))
     _STEPPERS[cache_key] = (game, out)
     return out
 
 
-_RES_KEYS = ("u", "v", "u_unaware", "ess", "ess_unaware", "nonfinite")
+_RES_KEYS = ("u", "v", "u_unaware", "u_se", "v_se", "u_unaware_se", "ess", "ess_unaware", "nonfinite")
 
 
 def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: int, ag, ad, *, bridge: bool = True,
-                  dtype: str = "float32", importance: bool = False, bar=None, pad_to: int | None = None,
+                  dtype: str = "float32", importance=None, bar=None, pad_to: int | None = None,
                   skip: set | frozenset = frozenset()) -> Rollouts:
     """Simulate the given run indices together (one compiled batch); see :func:`simulate`.
 
@@ -315,14 +372,15 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     running = np.zeros(R)
     adv = np.zeros(R)
     energy = np.zeros(R)
+    u_noise = np.zeros(R)
+    v_noise = np.zeros(R)
     ess = np.full((R, N), np.nan)
     exit_step = np.full(R, -1)
     warm = wstate = None
     fallbacks = np.zeros(R, int)
-    if importance and est is not None:
-        from .importance import WarmStart
-
-        warm = WarmStart()
+    importance = warm_start_of(importance)
+    if importance is not None and est is not None:
+        warm = importance
         wstate = warm.init(game, R, samples, opts, k0=0, unaware=isinstance(ag, Unaware))
     x_j = jnp.asarray(x, dt_)
     alive_j = jnp.asarray(alive)
@@ -360,6 +418,8 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
         running += np.where(live, h["running"], 0.0)
         adv += np.where(live, h["adv"], 0.0)
         energy += np.where(live, h["energy"], 0.0)
+        u_noise += np.where(live, h["u_noise"], 0.0)
+        v_noise += np.where(live, h["v_noise"], 0.0)
         ess[:, k] = np.where(live, h["ess"], np.nan)
         exit_step = np.where(h["exited_now"], k + 1, exit_step)
         traj[:, k + 1] = h["x"]
@@ -389,4 +449,5 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
                     trajectories=traj[sl], agent_cost=agent_cost[sl], adversary_energy=energy[sl],
                     game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds,
                     extra=dict(compile_seconds=compile_seconds, importance=bool(warm is not None),
-                               fallbacks=fallbacks[sl].tolist() if warm is not None else None))
+                               fallbacks=fallbacks[sl].tolist() if warm is not None else None),
+                    agent_noise_energy=u_noise[sl], adversary_noise_energy=v_noise[sl])

@@ -29,7 +29,8 @@ from . import random as sprandom
 from .game import Game
 from .rollout import EngineOptions, build_rollout, dtype_of, padded_paths
 
-__all__ = ["Solution", "solve", "Estimator", "get_estimator", "batch_paths", "DEGENERATE_ESS", "trace_count"]
+__all__ = ["Solution", "solve", "Estimator", "get_estimator", "batch_paths", "DEGENERATE_ESS", "trace_count",
+           "mixture_log_lr", "mixture_coef", "defensive_count"]
 
 #: below this effective sample size a Solution is flagged ``degenerate``
 DEGENERATE_ESS = 10.0
@@ -104,6 +105,38 @@ def weighted_stats(logw, eps0, valid):
     return log_xi, rel_se, ess, m, cov
 
 
+def defensive_count(samples: int, defensive: float) -> int:
+    """How many of a run's ``samples`` paths a defensive mixture draws from the plain law."""
+    if not 0.0 <= float(defensive) < 1.0:
+        raise ValueError(f"defensive must be in [0, 1), got {defensive}")
+    return int(round(float(defensive) * int(samples)))
+
+
+def mixture_coef(samples: int, n_plain: int, runs: int, padded: int, dtype):
+    """Per-path drift coefficients of a defensive mixture: the first ``n_plain`` paths of every run
+    are drawn from the plain law (0), the others from the proposal (1); padding paths get 1."""
+    c = jnp.where(jnp.arange(samples) < n_plain, 0.0, 1.0).astype(dtype)
+    c = jnp.tile(c, runs)
+    pad = padded - runs * samples
+    return jnp.concatenate([c, jnp.ones(pad, dtype)]) if pad else c
+
+
+def mixture_log_lr(log_lr, samples: int, n_plain: int):
+    """``log dP/dQ_mix`` of the deterministic defensive mixture from each path's ``log dP/dQ_α``.
+
+    With ``n_plain`` of ``samples`` paths drawn from ``P`` and the rest from ``Q_α`` (fixed
+    counts), weighting every path by ``dP/dQ_mix = 1/(ρ + (1−ρ) dQ_α/dP)``, ``ρ = n_plain/samples``,
+    keeps every self-normalised estimate consistent and the plain-law expectations unbiased
+    (the balance heuristic of multiple importance sampling), whichever component drew the path;
+    the weights are bounded by ``1/ρ``, so the variance is never more than ``1/ρ`` times the plain
+    estimator's.  ``n_plain = 0`` returns ``log_lr`` unchanged."""
+    if not n_plain:
+        return log_lr
+    rho = n_plain / samples
+    dt_ = log_lr.dtype
+    return -jnp.logaddexp(jnp.asarray(np.log(rho), dt_), jnp.asarray(np.log1p(-rho), dt_) - log_lr)
+
+
 def batch_paths(x, run_ids, active, samples: int, padded: int):
     """The engine's inputs for ``samples`` paths from each run's state, padded to ``padded`` paths.
 
@@ -130,13 +163,20 @@ class Estimator:
     ``__call__(x (R, n), k0, run_ids (R,), active (R,), key, alpha (R, N, k))`` returns
     per-run arrays (a dict); compiled once, reused for every state, time and key.
     ``alpha`` (one open-loop noise-channel proposal per run) is used only when
-    the estimator was built with ``proposal=True`` (or a ``feedback`` proposal).
+    the estimator was built with ``proposal=True`` (or a ``feedback`` proposal);
+    ``defensive`` (``ρ``) then draws the first ``round(ρ·samples)`` paths of every run
+    from the plain law (a defensive mixture, see :func:`mixture_log_lr`), and the
+    output also holds the per-path ``logw`` and ``log_lr`` (``(R, samples)``, ``−inf``
+    for invalid paths) that a warm start's update needs.
     With ``unaware=True`` it also returns the unaware agent's ``u_unaware`` from
     the same paths (the game with ``G_v = 0`` and its own λ)."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
-                 unaware: bool = False, proposal: bool = False, feedback: Callable | None = None):
+                 unaware: bool = False, proposal: bool = False, feedback: Callable | None = None,
+                 defensive: float = 0.0):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
+        n_plain = defensive_count(samples, defensive)
+        self.defensive = float(defensive)
         self.lam = game.lam
         self.lam_unaware = game.without_adversary().lam if unaware else None
         dt_ = dtype_of(opts.dtype)
@@ -171,11 +211,12 @@ class Estimator:
             _TRACES["count"] += 1
             x = x.astype(dt_)
             xs, ids, valid, group = batch_paths(x, run_ids, active, samples, P_pad)
-            o = rollout(xs, valid, ids, k0, key, alpha, group)
+            coef = mixture_coef(samples, n_plain, runs, P_pad, dt_) if proposal else None
+            o = rollout(xs, valid, ids, k0, key, alpha, group, coef)
             sl = slice(0, P)
             cost = o.cost[sl].reshape(runs, samples)
             exited = o.exited[sl].reshape(runs, samples)
-            lr = o.log_lr[sl].reshape(runs, samples)
+            lr = mixture_log_lr(o.log_lr[sl], samples, n_plain).reshape(runs, samples)
             finite = o.finite[sl].reshape(runs, samples)
             valid_rs = valid[sl].reshape(runs, samples)
             t = jnp.asarray(t0, dt_) + jnp.asarray(k0, dt_) * jnp.asarray(dt, dt_)
@@ -185,7 +226,8 @@ class Estimator:
                 a0 = alpha[:, jnp.minimum(k0, game.steps - 1)].astype(dt_)
                 if feedback is not None:
                     a0 = a0 + jax.vmap(feedback, in_axes=(0, None))(x, t).astype(dt_)
-                eps0 = eps0 + a0[:, None, :] * sqrt_dt
+                c0 = coef[sl].reshape(runs, samples, 1)
+                eps0 = eps0 + c0 * a0[:, None, :] * sqrt_dt
             Au, Av, Aun = jax.vmap(gains, in_axes=(0, None))(x, t)
 
             def per_run(lamv, A_list):
@@ -202,6 +244,9 @@ class Estimator:
             res = dict(log_xi=log_xi, rel_se=rel_se, ess=ess, m=m, u=u, u_se=u_se, v=v, v_se=v_se,
                        exit_fraction=jnp.sum(exited & valid_rs, axis=1) / jnp.maximum(jnp.sum(valid_rs, axis=1), 1),
                        nonfinite=jnp.sum(~finite & valid_rs, axis=1))
+            if proposal:
+                ok = valid_rs & finite
+                res.update(logw=jnp.where(ok, -cost / lam + lr, -jnp.inf), log_lr=lr)
             if lam_u is not None:
                 _, _, essu, _, ((uu, uu_se),) = per_run(lam_u, [Aun])
                 res.update(u_unaware=uu, u_unaware_se=uu_se, ess_unaware=essu)
@@ -219,12 +264,13 @@ _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def get_estimator(game: Game, runs: int, samples: int, opts: EngineOptions, unaware: bool = False,
-                  proposal: bool = False, feedback: Callable | None = None) -> Estimator:
+                  proposal: bool = False, feedback: Callable | None = None, defensive: float = 0.0) -> Estimator:
     """The cached :class:`Estimator` for these settings (compiled once per process)."""
     per_game = _CACHE.setdefault(game, {})
-    key = (runs, samples, opts, unaware, proposal, feedback)
+    key = (runs, samples, opts, unaware, proposal, feedback, float(defensive))
     if key not in per_game:
-        per_game[key] = Estimator(game, runs, samples, opts, unaware=unaware, proposal=proposal, feedback=feedback)
+        per_game[key] = Estimator(game, runs, samples, opts, unaware=unaware, proposal=proposal, feedback=feedback,
+                                  defensive=defensive)
     return per_game[key]
 
 

@@ -49,8 +49,12 @@ the cross-entropy sense (minimise ``KL(Q* ‖ Q_α)`` over the sequence ``α``, 
 normals are counter-based (:mod:`saddlepath.random`), every path's noise can be
 recomputed after the rollout; :class:`WarmStart` resamples ``replay`` paths
 per run from the weights (systematic resampling, which keeps every weighted
-sum unbiased) and replays them step by step to get both their noise and when
-they stopped.  After a decision the updated sequence is the proposal of the
+sum unbiased) and the engine replays exactly those paths (the others start
+stopped and are compacted away), summing their noise at every step while they
+run (:func:`saddlepath.rollout.build_rollout` with ``accumulate``).  With a
+defensive share (below) the weighted mean increment is ``c̄_k α_k + Σ p ε/√Δ``,
+``c̄_k`` the weight share of the paths drawn with the drift, and the update uses
+exactly that.  After a decision the updated sequence is the proposal of the
 next decision (the alpha array is indexed by *absolute* step, so "shifting" is
 advancing the decision index).
 
@@ -65,6 +69,25 @@ refined open-loop proposal concentrates on the dominant "exit quickly" paths
 near the target, about 17 % of ξ: log ξ comes out ≈ 0.18 low and u*₁ ≈ 0.09
 high, several of its own standard errors (``benchmarks/importance.py``).  The
 ESS threshold only catches proposals that collapse onto a handful of paths.
+
+A *defensive mixture* (``defensive=ρ`` on any proposal or :class:`WarmStart`)
+draws a share ``ρ`` of the paths from the plain law and weights every path by
+``dP/dQ_mix = 1/(ρ + (1 − ρ) dQ_α/dP)`` (the balance heuristic; exact for fixed
+counts).  The weights are bounded by ``1/ρ``, so the estimate is never worse
+than the plain estimator's with ``ρS`` paths, and modes the proposal misses keep
+being sampled.  At the unicycle's start (γ² = 2, 10 seeds of 10⁴ samples,
+ρ = 0.2) it removed the bias above (log ξ within 1.7 SE of a pooled 10⁵-sample
+plain estimate, against −4.8 SE without) at the price of most of the variance
+gain (ESS 2289 against 7820 without, plain 444).
+
+In the closed loop of the paper's Experiment 2 (γ² = 3, η = 1) open-loop warm
+starts at 10³ samples per decision make the agent *worse*: the first decisions'
+paths almost all exit, the cross-entropy update follows the quick-exit mode, and
+the agent steers into the wall (P_fail 1.0 over 10 runs, against 0.8 for the
+plain estimator at 10³ and 0.14 at 10⁴), with or without a defensive share or a
+10⁴-sample warm-up at the start.  An open-loop sequence learnt from a handful of
+paths cannot find a mode it never sampled; this game needs a better-informed
+(state-feedback) proposal.
 """
 
 from __future__ import annotations
@@ -78,12 +101,20 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from . import random as sprandom
-from .estimator import DEGENERATE_ESS, Solution, batch_paths, get_estimator, solution_from
+from .estimator import (
+    DEGENERATE_ESS,
+    Solution,
+    batch_paths,
+    defensive_count,
+    get_estimator,
+    mixture_coef,
+    mixture_log_lr,
+    solution_from,
+)
 from .game import Game
-from .rollout import EngineOptions, bridge_crossing_probability, build_rollout, dtype_of, padded_paths
+from .rollout import EngineOptions, build_rollout, dtype_of, padded_paths
 
 __all__ = [
     "Proposal",
@@ -107,10 +138,15 @@ class Proposal:
         degenerate (default :data:`saddlepath.estimator.DEGENERATE_ESS`).
     fallback: on degeneracy, recompute with the plain estimator (default) and
         say so in ``Solution.warnings``; ``False`` returns the IS estimate with a warning.
+    defensive: share ``ρ`` of the paths drawn from the plain law (a defensive
+        mixture, weighted by ``dP/dQ_mix = 1/(ρ + (1−ρ) dQ_α/dP)``): the weights stay
+        below ``1/ρ``, so modes the proposal misses are still sampled and the variance
+        is at most ``1/ρ`` times the plain estimator's (default 0: the proposal alone).
     """
 
     min_ess: float = DEGENERATE_ESS
     fallback: bool = True
+    defensive: float = 0.0
 
     #: state feedback ``α_fb(x, t) -> (k,)`` or None
     feedback: Callable | None = None
@@ -172,6 +208,7 @@ class OpenLoop(Proposal):
     start: int | None = None
     min_ess: float = DEGENERATE_ESS
     fallback: bool = True
+    defensive: float = 0.0
 
     def sequence(self, game: Game, k0: int) -> np.ndarray:
         return _resolve_sequence(self.alpha, self.start, game, k0)
@@ -192,6 +229,7 @@ class Feedback(Proposal):
     start: int | None = None
     min_ess: float = DEGENERATE_ESS
     fallback: bool = True
+    defensive: float = 0.0
 
     @property
     def feedback(self) -> Callable:  # type: ignore[override]
@@ -245,7 +283,8 @@ def solve_with_proposal(game: Game, x: np.ndarray, k0: int, samples: int, opts: 
     if fb is not None:
         _check_feedback(game, fb, x, t)
     t_start = time.perf_counter()
-    est = get_estimator(game, 1, int(samples), opts, proposal=True, feedback=fb)
+    defensive_count(int(samples), prop.defensive)  # validates
+    est = get_estimator(game, 1, int(samples), opts, proposal=True, feedback=fb, defensive=float(prop.defensive))
     dt_ = dtype_of(opts.dtype)
     res = est(jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key,
               jnp.asarray(seq[None], dt_))
@@ -295,8 +334,10 @@ class _Kernel:
     returning the weighted noise sums of the alive paths at every step and the
     diagnostics."""
 
-    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int):
+    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
+                 defensive: float = 0.0):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
+        n_plain = defensive_count(samples, defensive)
         dt_ = dtype_of(opts.dtype)
         self.dtype = dt_
         P = runs * samples
@@ -308,9 +349,6 @@ class _Kernel:
         N, kdim = game.steps, game.k
         t0, dt = float(game.t0), float(game.dt)
         sqrt_dt = float(np.sqrt(dt))
-        eta = float(game.eta)
-        sdf = game.safe_set.signed_distance
-        use_bridge = opts.bridge and not game.bridge_is_trivial()
         gain = _gain_u(game, sqrt_dt)
         R, S = runs, samples
 
@@ -321,13 +359,14 @@ class _Kernel:
         def weights(x, k0, run_ids, active, key, alpha):
             x = x.astype(dt_)
             xs, ids, valid, group = batch_paths(x, run_ids, active, S, P_pad)
-            o = rollout(xs, valid, ids, k0, key, alpha.astype(dt_), group)
+            coef = mixture_coef(S, n_plain, R, P_pad, dt_)
+            o = rollout(xs, valid, ids, k0, key, alpha.astype(dt_), group, coef)
             ok = (valid & o.finite)[:P].reshape(R, S)
-            logw = jnp.where(ok, -o.cost[:P].reshape(R, S) / lam + o.log_lr[:P].reshape(R, S), -jnp.inf)
-            return logw, o.log_lr[:P].reshape(R, S)
+            lr = mixture_log_lr(o.log_lr[:P], S, n_plain).reshape(R, S)
+            logw = jnp.where(ok, -o.cost[:P].reshape(R, S) / lam + lr, -jnp.inf)
+            return logw, lr
 
-        f1, V1, psi1, Sg1 = game.drift, game.state_cost, game.terminal_cost, game.Sigma_at
-        sdf_vg = jax.value_and_grad(sdf)
+        replayer = build_rollout(game, P_pad, opts, proposal=True, accumulate=R)
 
         def moments(logw, log_lr, x, k0, run_ids, active, key, alpha):
             x = x.astype(dt_)
@@ -342,7 +381,9 @@ class _Kernel:
             # --- diagnostics of the whole sample: the IS estimate and, from the same
             # samples, what the plain estimator's ESS and stderr would be
             a0 = alpha[:, jnp.minimum(k0, N - 1)]
-            eps0 = sprandom.normals(key, ids.reshape(-1), k0, kdim, dt_).reshape(R, S, kdim) + a0[:, None, :] * sqrt_dt
+            coef = mixture_coef(S, n_plain, R, R * S, dt_).reshape(R, S)
+            eps0 = (sprandom.normals(key, ids.reshape(-1), k0, kdim, dt_).reshape(R, S, kdim)
+                    + coef[..., None] * a0[:, None, :] * sqrt_dt)
             m = jnp.einsum("rs,rsk->rk", p, eps0)
             d = eps0 - m[:, None, :]
             cov = jnp.einsum("rs,rsk,rsj->rkj", p * p, d, d)
@@ -354,67 +395,33 @@ class _Kernel:
             u_se_p = jnp.sqrt(jnp.maximum(jnp.einsum("rck,rkj,rcj->rc", A, cov_p, A), 0.0))
             ess = 1.0 / jnp.maximum(jnp.sum(p * p, axis=1), 1e-30)
             ess_p = 1.0 / jnp.maximum(jnp.sum(q, axis=1), 1e-30)
-            # --- K paths resampled from the weights (systematic resampling), replayed step by step.
-            # Σ_i p_i h_i ≈ (1/K) Σ_j h_{i_j} is unbiased for any h, including the noise at every
-            # step; keeping the K heaviest paths instead would be biased whenever the weights are
-            # spread (heavy paths are those whose noise went one way).
+            # --- K paths resampled from the weights (systematic resampling) and replayed by the
+            # engine itself (same ids, key, proposal, mixture components: the same paths), which
+            # sums their noise at every step while they run.  Σ_i p_i h_i ≈ (1/K) Σ_j h_{i_j} is
+            # unbiased for any h, including the noise at every step; keeping the K heaviest paths
+            # instead would be biased whenever the weights are spread (heavy paths are those whose
+            # noise went one way).  A path drawn j times counts j/K; the others start stopped and
+            # cost nothing once the engine compacts them away.
             cdf = jnp.cumsum(p, axis=1)
             cdf = cdf / jnp.where(has[:, None], cdf[:, -1:], 1.0)
             u0 = sprandom.uniforms(key, run_ids.astype(jnp.uint32), N + 1, 77, dt_)  # one per run
             pos = (u0[:, None] + jnp.arange(K, dtype=dt_)[None, :]) / K
             idx = jnp.minimum(jax.vmap(jnp.searchsorted)(cdf, pos), S - 1).astype(jnp.int32)  # (R, K), sorted
             distinct = 1 + jnp.sum(idx[:, 1:] != idx[:, :-1], axis=1)
-            vals = jnp.take_along_axis(logw, idx, axis=1)
-            pk = jnp.where(has[:, None] & jnp.isfinite(vals), 1.0 / K, 0.0).astype(dt_).reshape(-1)  # (R*K,)
-            tid = jnp.take_along_axis(ids, idx, axis=1).reshape(-1)
-            grp = jnp.repeat(jnp.arange(R, dtype=jnp.int32), K)
-            xs = jnp.repeat(x, K, axis=0)
-            m0, g0 = jax.vmap(sdf_vg)(xs)
-            alive = (pk > 0) & (m0 > 0)
-
-            def one(xk, live, mk, gk, a, eps, u, tk):
-                Sg = Sg1(xk, tk)
-                xn = xk + f1(xk, tk) * dt + Sg @ eps * sqrt_dt + Sg @ a * dt
-                dlr = -jnp.dot(a, eps) * sqrt_dt - 0.5 * jnp.dot(a, a) * dt
-                m1, g1 = sdf_vg(xn)
-                out = ~(m1 > 0)
-                if use_bridge:
-                    out = out | (u < bridge_crossing_probability(mk, m1, gk, Sg.T, dt))
-                return (jnp.where(live, xn, xk), live & ~out, jnp.where(live, m1, mk), jnp.where(live, g1, gk),
-                        jnp.where(live, V1(xk, tk) * dt, 0.0), jnp.where(live, dlr, 0.0))
-
-            one_v = jax.vmap(one, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
-
-            def cond(c):
-                return (c["k"] < N) & jnp.any(c["alive"])
-
-            def body(c):
-                k = c["k"]
-                tk = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
-                eps = sprandom.normals(key, tid, k, kdim, dt_)
-                u = sprandom.uniforms(key, tid, k, 0, dt_) if use_bridge else jnp.zeros(tid.shape, dt_)
-                a = alpha[grp, jnp.minimum(k, N - 1)]
-                live = c["alive"]
-                xn, alive, mk, gk, dv, dlr = one_v(c["x"], live, c["m"], c["g"], a, eps, u, tk)
-                wl = jnp.where(live, pk, 0.0).reshape(R, K)
-                new = dict(c)
-                new.update(x=xn, alive=alive, m=mk, g=gk, srun=c["srun"] + dv, lr=c["lr"] + dlr, k=k + 1)
-                new["num"] = c["num"].at[:, k].set(jnp.einsum("rq,rqk->rk", wl, eps.reshape(R, K, kdim)))
-                new["den"] = c["den"].at[:, k].set(jnp.sum(wl, axis=1))
-                new["sq"] = c["sq"].at[:, k].set(jnp.sum(wl * wl, axis=1))
-                return new
-
-            c0 = dict(k=k0, x=xs, alive=alive, m=m0, g=g0, srun=jnp.zeros(R * K, dt_), lr=jnp.zeros(R * K, dt_),
-                      num=jnp.zeros((R, N, kdim), dt_), den=jnp.zeros((R, N), dt_), sq=jnp.zeros((R, N), dt_))
-            c = lax.while_loop(cond, body, c0)
-            term = jnp.where(c["alive"], jax.vmap(psi1)(c["x"]), jnp.asarray(eta, dt_))
-            logw_re = -(c["srun"] + term) / lam + c["lr"]
-            # replay check: the replayed heavy paths must reproduce the engine's log-weights
-            dl = jnp.abs(logw_re - vals.reshape(-1))
-            mism = jnp.max(jnp.where(pk > 0, dl, 0.0).reshape(R, K), axis=1)
+            drawn = jnp.zeros((R, S), dt_).at[jnp.arange(R)[:, None], idx].add(1.0 / K)
+            drawn = jnp.where(has[:, None] & jnp.isfinite(logw), drawn, 0.0)
+            xs, ids_f, valid, group = batch_paths(x, run_ids, active, S, P_pad)
+            w = jnp.concatenate([drawn.reshape(-1), jnp.zeros(P_pad - P, dt_)]) if P_pad > P else drawn.reshape(-1)
+            o = replayer(xs, valid & (w > 0), ids_f, k0, key, alpha, group, mixture_coef(S, n_plain, R, P_pad, dt_), w)
+            # replay check: the replayed paths must reproduce the weights they were drawn with
+            lr_re = mixture_log_lr(o.log_lr[:P], S, n_plain).reshape(R, S)
+            logw_re = -o.cost[:P].reshape(R, S) / lam + lr_re
+            mism = jnp.max(jnp.where(drawn > 0, jnp.abs(logw_re - logw), 0.0), axis=1)
             diag = dict(ess=ess, ess_plain=ess_p, u_se=u_se, u_se_plain=u_se_p, m=m, distinct=distinct,
                         replay_mismatch=mism)
-            return c["num"], c["den"], c["sq"], diag
+            sums = o.sums
+            # Σ over resampled copies of (1/K)² 1{alive} is den / K
+            return sums["num"], sums["den"], sums["den"] / K, sums["dc"], diag
 
         self.weights = jax.jit(weights)
         self.moments = jax.jit(moments)
@@ -423,22 +430,26 @@ class _Kernel:
 _KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, replay: int) -> _Kernel:
+def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
+            defensive: float = 0.0) -> _Kernel:
     per_game = _KERNELS.setdefault(game, {})
-    key = (runs, samples, opts, int(replay))
+    key = (runs, samples, opts, int(replay), float(defensive))
     if key not in per_game:
-        per_game[key] = _Kernel(game, runs, samples, opts, replay)
+        per_game[key] = _Kernel(game, runs, samples, opts, replay, defensive)
     return per_game[key]
 
 
 def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: int,
-                 opts: EngineOptions = EngineOptions(), replay: int = 1024, logw=None, log_lr=None) -> dict:
+                 opts: EngineOptions = EngineOptions(), replay: int = 1024, logw=None, log_lr=None,
+                 defensive: float = 0.0) -> dict:
     """Weighted noise moments and diagnostics of one batch (what :class:`WarmStart` uses).
 
     Arguments as for an :class:`~saddlepath.estimator.Estimator` call (``x (R, n)``,
     ``run_ids (R,)``, ``active (R,)``, ``alpha (R, N, k)``); the paths are the
     same.  Returns numpy arrays: ``num (R, N, k)`` = Σ_i p_i 1{alive_i,k} ε_{i,k},
-    ``den (R, N)`` = Σ_i p_i 1{alive_i,k}, ``sq (R, N)`` = Σ_i p_i² 1{alive_i,k}
+    ``den (R, N)`` = Σ_i p_i 1{alive_i,k}, ``sq (R, N)`` = Σ_i p_i² 1{alive_i,k},
+    ``dc (R, N)`` = Σ_i p_i 1{alive_i,k} c_i (``c_i`` = 1 for a path drawn from the
+    proposal, 0 for one of the ``defensive`` share drawn from the plain law)
     (estimated from ``replay`` paths per run resampled from the weights ``p``,
     each counting ``1/replay``) and the diagnostics
 
@@ -461,14 +472,14 @@ def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: i
     """
     x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
     R = x.shape[0]
-    ker = _kernel(game, R, int(samples), opts, replay)
+    ker = _kernel(game, R, int(samples), opts, replay, defensive)
     dt_ = ker.dtype
     args = (x, jnp.int32(k0), jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active, bool), jnp.uint32(key),
             jnp.asarray(alpha, dt_))
     if logw is None or log_lr is None:
         logw, log_lr = ker.weights(*args)
-    num, den, sq, diag = ker.moments(jnp.asarray(logw, dt_), jnp.asarray(log_lr, dt_), *args)
-    out = jax.device_get(dict(num=num, den=den, sq=sq, **diag))
+    num, den, sq, dc, diag = ker.moments(jnp.asarray(logw, dt_), jnp.asarray(log_lr, dt_), *args)
+    out = jax.device_get(dict(num=num, den=den, sq=sq, dc=dc, **diag))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -491,6 +502,7 @@ class WarmState:
     k: int = 0
     unaware: bool = False
     history: list = field(default_factory=list)
+    warmed: bool = False  #: the warm-up refinement (``WarmStart.warmup``) has run
 
     def proposal(self, run: int = 0, **kw) -> OpenLoop:
         """Run ``run``'s sequence as an :class:`OpenLoop` (absolute-indexed) for :func:`saddlepath.solve`."""
@@ -517,6 +529,15 @@ class WarmStart:
         :meth:`decide` its estimate is recomputed with the plain estimator and
         its sequence restarts from the plain samples.
     max_alpha: entries are clipped to ``[-max_alpha, max_alpha]`` (guards against runaway updates).
+    warmup: refinement iterations at the first decision only (the proposal has nothing to
+        start from there), each from ``warmup_samples`` paths with the full step ``β = 1``;
+        later decisions warm-start from it.  Paths at the first decision are cheap next to a
+        run's hundreds of decisions, and a proposal learnt from too few paths can lock onto the
+        wrong mode (see the module notes).
+    warmup_samples: paths per warm-up iteration (default: the decision's ``samples``).
+    defensive: share ``ρ`` of every run's paths drawn from the plain law (a defensive mixture,
+        see :class:`Proposal`): an open-loop sequence follows one mode of the weight and can miss
+        the others; the plain share keeps sampling them, and the weights stay below ``1/ρ``.
 
     Closed loop (``R`` runs)::
 
@@ -535,7 +556,8 @@ class WarmStart:
     """
 
     def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 0.5, smooth: int = 5,
-                 replay: int = 1024, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3):
+                 replay: int = 1024, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3,
+                 defensive: float = 0.0, warmup: int = 0, warmup_samples: int | None = None):
         if not 0 < step <= 1:
             raise ValueError(f"step must be in (0, 1], got {step}")
         if int(iterations) < 0 or int(smooth) < 0 or int(replay) < 1:
@@ -547,6 +569,21 @@ class WarmStart:
         self.replay = int(replay)
         self.min_ess = float(min_ess)
         self.max_alpha = float(max_alpha)
+        defensive_count(2, defensive)  # validates the share
+        self.defensive = float(defensive)
+        if int(warmup) < 0 or (warmup_samples is not None and int(warmup_samples) < 2):
+            raise ValueError("warmup must be >= 0 and warmup_samples >= 2")
+        self.warmup = int(warmup)
+        self.warmup_samples = None if warmup_samples is None else int(warmup_samples)
+
+    def describe(self) -> dict:
+        """The settings, for results files."""
+        return dict(iterations=self.iterations, refine_samples=self.refine_samples, step=self.step,
+                    smooth=self.smooth, replay=self.replay, min_ess=self.min_ess, max_alpha=self.max_alpha,
+                    defensive=self.defensive, warmup=self.warmup, warmup_samples=self.warmup_samples)
+
+    def __repr__(self) -> str:
+        return "WarmStart(" + ", ".join(f"{k}={v!r}" for k, v in self.describe().items()) + ")"
 
     # ------------------------------------------------------------ state
     def init(self, game: Game, runs: int, samples: int = 10_000, opts: EngineOptions = EngineOptions(),
@@ -572,24 +609,31 @@ class WarmStart:
         return dataclasses.replace(state, alpha=a, k=state.k + 1)
 
     # ------------------------------------------------------------ update
-    def _apply(self, state: WarmState, mom: dict, k0: int, active) -> np.ndarray:
+    def _apply(self, state: WarmState, mom: dict, k0: int, active, step: float | None = None) -> np.ndarray:
         num, den = mom["num"].astype(float), mom["den"].astype(float)
+        dc = mom["dc"].astype(float) if "dc" in mom else den
         if self.smooth:
             h = self.smooth
             c_num = np.concatenate([np.zeros_like(num[:, :1]), np.cumsum(num, axis=1)], axis=1)
             c_den = np.concatenate([np.zeros_like(den[:, :1]), np.cumsum(den, axis=1)], axis=1)
+            c_dc = np.concatenate([np.zeros_like(dc[:, :1]), np.cumsum(dc, axis=1)], axis=1)
             N = num.shape[1]
             lo = np.clip(np.arange(N) - h, 0, N)
             hi = np.clip(np.arange(N) + h + 1, 0, N)
             num = c_num[:, hi] - c_num[:, lo]
             den = c_den[:, hi] - c_den[:, lo]
+            dc = c_dc[:, hi] - c_dc[:, lo]
             alive_now = mom["den"] > 0  # pool only onto steps that some heavy path reached
         else:
             alive_now = den > 0
         ok = alive_now & (den > 1e-12) & np.asarray(active, bool)[:, None]
         ok[:, :k0] = False
-        inc = np.where(ok[..., None], num / np.where(ok, den, 1.0)[..., None], 0.0) / np.sqrt(state.game.dt)
-        a = state.alpha + self.step * inc
+        safe_den = np.where(ok, den, 1.0)
+        inc = np.where(ok[..., None], num / safe_den[..., None], 0.0) / np.sqrt(state.game.dt)
+        # the weighted mean increment is c̄ α + inc (c̄ = share of the weight on proposal-drawn paths):
+        # the cross-entropy sequence minus the old one is inc − (1 − c̄) α
+        lag = np.where(ok, 1.0 - dc / safe_den, 0.0)[..., None] * state.alpha
+        a = state.alpha + (self.step if step is None else step) * (inc - lag)
         return np.clip(a, -self.max_alpha, self.max_alpha)
 
     def update(self, state: WarmState, x, k0: int, run_ids, active, key, res: dict | None = None,
@@ -606,7 +650,8 @@ class WarmStart:
         a_used = state.alpha if alpha is None else np.asarray(alpha, float)
         per_path = res is not None and "logw" in res and "log_lr" in res
         mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.replay,
-                           logw=res["logw"] if per_path else None, log_lr=res["log_lr"] if per_path else None)
+                           logw=res["logw"] if per_path else None, log_lr=res["log_lr"] if per_path else None,
+                           defensive=self.defensive)
         new_alpha = self._apply(dataclasses.replace(state, alpha=a_used), mom, int(k0), active)
         entry = dict(k=int(k0), ess=mom["ess"], ess_plain=mom["ess_plain"], u_se=mom["u_se"],
                      u_se_plain=mom["u_se_plain"], distinct=mom["distinct"], replay_mismatch=mom["replay_mismatch"])
@@ -619,15 +664,19 @@ class WarmStart:
 
         Records ``refine_ess`` (one array per iteration) in the next history entry's place: the
         returned state's ``history`` gains one entry with ``k``, ``refine_ess``, ``refine_ess_plain``."""
-        if not self.iterations:
+        return self._refine(state, x, k0, run_ids, active, key, self.iterations,
+                            int(self.refine_samples or state.samples), None, 0x2EF1)
+
+    def _refine(self, state, x, k0, run_ids, active, key, iterations: int, samples: int, step, stream: int):
+        if not iterations:
             return state
-        samples = int(self.refine_samples or state.samples)
         essl, essp = [], []
         a = state.alpha
-        for it in range(self.iterations):
-            kk = sprandom.derive_key(int(key), 0x2EF1, it)
-            mom = path_moments(state.game, x, k0, run_ids, active, kk, a, samples, state.opts, self.replay)
-            a = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active)
+        for it in range(iterations):
+            kk = sprandom.derive_key(int(key), stream, it)
+            mom = path_moments(state.game, x, k0, run_ids, active, kk, a, samples, state.opts, self.replay,
+                               defensive=self.defensive)
+            a = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active, step)
             essl.append(mom["ess"])
             essp.append(mom["ess_plain"])
         entry = dict(k=int(k0), refine_ess=np.stack(essl), refine_ess_plain=np.stack(essp))
@@ -646,17 +695,22 @@ class WarmStart:
         run_ids = jnp.asarray(run_ids, jnp.uint32)
         active_np = np.asarray(active, bool)
         active = jnp.asarray(active_np)
+        if self.warmup and not state.warmed:
+            state = self._refine(state, x, k0, run_ids, active, key, self.warmup,
+                                 int(self.warmup_samples or state.samples), 1.0, 0x3A7B)
+            state = dataclasses.replace(state, warmed=True)
         state = self.refine(state, x, k0, run_ids, active, key)
-        est = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware, proposal=True)
+        est = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware, proposal=True,
+                            defensive=self.defensive)
         res = jax.device_get(est(x, k0, run_ids, active, key, self.alpha(state)))
         bad = active_np & ~(np.asarray(res["ess"]) >= self.min_ess)
         a_used = state.alpha
         if bad.any():
-            plain = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware)
-            pres = jax.device_get(plain(x, k0, run_ids, jnp.asarray(bad), key))
-            res = {kk: np.where(bad.reshape((-1,) + (1,) * (np.ndim(v) - 1)), pres[kk], v) for kk, v in res.items()}
+            # the zero proposal is the plain estimator (same paths, same numbers): one compiled kernel
             a_used = state.alpha.copy()
-            a_used[bad] = 0.0  # the plain paths are the zero proposal's: restart those runs from them
+            a_used[bad] = 0.0  # ... and those runs' sequences restart from the plain paths
+            pres = jax.device_get(est(x, k0, run_ids, jnp.asarray(bad), key, jnp.asarray(a_used, est.zero_alpha.dtype)))
+            res = {kk: np.where(bad.reshape((-1,) + (1,) * (np.ndim(v) - 1)), pres[kk], v) for kk, v in res.items()}
         res = dict(res)
         res["fallback"] = bad
         state = self.update(state, x, k0, run_ids, active, key, res=res, alpha=a_used)

@@ -61,6 +61,9 @@ class RolloutOutput:
     exited: jax.Array  # (P,) bool, left the safe set before T
     log_lr: jax.Array  # (P,) log likelihood ratio of the proposal (0 without one)
     finite: jax.Array  # (P,) bool, the path stayed finite
+    #: with ``accumulate``: per group and step, sums over the paths still running of
+    #: ``w ε`` (G, N, k), ``w`` (G, N) and ``w c`` (G, N) (``w`` the ``weight`` input)
+    sums: dict | None = None
 
 
 def dtype_of(name: str):
@@ -132,16 +135,26 @@ def _widths(P: int, opts: EngineOptions) -> list[int]:
 
 
 def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = False,
-                  feedback: Callable | None = None) -> Callable:
+                  feedback: Callable | None = None, accumulate: int = 0) -> Callable:
     """Compile-ready rollout over ``paths`` paths (a multiple of the device count).
 
-    Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha, group (P,))
-    -> RolloutOutput``.  With ``proposal=True`` the paths are sampled from
-    ``dx = f dt + Σ(α dt + dw)`` with the open-loop ``alpha[group, k]`` (shape
+    Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha, group (P,), coef (P,))
+    -> RolloutOutput``.  With ``proposal=True`` path ``i`` is sampled from
+    ``dx = f dt + Σ(c_i α dt + dw)`` with the open-loop ``alpha[group, k]`` (shape
     ``(G, N, k)``: one sequence per group of paths, e.g. per closed-loop run) plus
-    ``feedback(x, t)`` if given, and ``log_lr`` accumulates the Girsanov log
-    likelihood ratio ``−∫αᵀdw − ½∫‖α‖²dt``.  Without a proposal ``alpha`` and
-    ``group`` are ignored and the α terms are compiled out."""
+    ``feedback(x, t)`` if given, and ``c_i = coef[i]`` (1: the proposal, 0: the
+    plain law, as the defensive share of a mixture draws it).  ``log_lr``
+    accumulates the Girsanov log likelihood ratio of the plain law against the
+    proposal ``Q_α`` *along the path as drawn*: per step
+    ``log dP/dQ_α = −αᵀε√Δ − (c − ½)‖α‖²Δ`` (``ε`` the step's normals), i.e.
+    ``−∫αᵀdw + ½∫‖α‖²dt`` with ``dw = cαΔ + √Δ ε``.  Without a proposal ``alpha``,
+    ``group`` and ``coef`` are ignored and the α terms are compiled out.
+
+    ``accumulate=G`` (with ``proposal=True``) adds a per-path ``weight`` input and
+    returns in ``RolloutOutput.sums`` the per-step sums, for each group ``g < G``,
+    over the paths of the group still running at that step, of ``weight·ε``,
+    ``weight`` and ``weight·c`` (what a cross-entropy update of an open-loop
+    proposal needs; paths with ``alive0`` False cost nothing after compaction)."""
     dt_ = dtype_of(opts.dtype)
     ndev = device_count(opts)
     if paths % ndev:
@@ -155,6 +168,9 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     use_bridge = opts.bridge and not game.bridge_is_trivial()
     Sig_c = game._Sigma_const
     widths = _widths(local_P, opts)
+    G = int(accumulate)
+    if G and not proposal:
+        raise ValueError("accumulate needs proposal=True (the sums are per proposal group)")
 
     # Structure-of-arrays layout inside the loop: states are (n, P), so every
     # coordinate is a contiguous vector and XLA's fused loops vectorize.
@@ -188,10 +204,12 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
             a = alpha[s["group"], jnp.minimum(k, N - 1)].astype(dt_).T  # (k, P)
             if fb_v is not None:
                 a = a + fb_v(xk, t).astype(dt_)
-            # α drift in the noise channel and its Girsanov log-weight
-            drift_a = _const_matvec(Sig_c, a, dt_) if Sig_c is not None else jnp.einsum("nkp,kp->np", SgB, a)
+            # α drift in the noise channel (scaled by the path's mixture coefficient) and its Girsanov log-weight
+            c = s["coef"]
+            ac = a * c[None]
+            drift_a = _const_matvec(Sig_c, ac, dt_) if Sig_c is not None else jnp.einsum("nkp,kp->np", SgB, ac)
             xn = xn + drift_a * dt
-            dlr = -jnp.sum(a * eps, axis=0) * sqrt_dt - 0.5 * jnp.sum(a * a, axis=0) * dt
+            dlr = -jnp.sum(a * eps, axis=0) * sqrt_dt - (c - 0.5) * jnp.sum(a * a, axis=0) * dt
             lr = lr + jnp.where(live, dlr, 0.0)
         srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
         xn = lax.optimization_barrier(xn)
@@ -209,9 +227,19 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         if use_bridge:
             new["m"] = jnp.where(live, m1, s["m"])
             new["g"] = jnp.where(live[None], g1, s["g"])
-        return new
+        return new, eps, live
 
-    def local(x, alive, ids, k0, key, alpha, group):
+    def accumulate_step(acc, k, s, eps, live):
+        """Add one step's per-group sums over the running paths (segment sums over ``group``)."""
+        wl = jnp.where(live, s["w"], 0.0)
+        seg = lambda v: jax.ops.segment_sum(v, s["group"], num_segments=G)  # noqa: E731
+        kk = jnp.minimum(k, N - 1)
+        num = jnp.stack([seg(wl * eps[j]) for j in range(kdim)], axis=-1)  # (G, k)
+        return dict(num=lax.dynamic_update_slice(acc["num"], num[:, None, :], (0, kk, 0)),
+                    den=lax.dynamic_update_slice(acc["den"], seg(wl)[:, None], (0, kk)),
+                    dc=lax.dynamic_update_slice(acc["dc"], seg(wl * s["coef"])[:, None], (0, kk)))
+
+    def local(x, alive, ids, k0, key, alpha, group, coef, weight):
         x = x.astype(dt_).T  # (n, P)
         m0, g0 = sdf_v(x)
         alive = alive & (m0 > 0)
@@ -222,27 +250,34 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
             state["m"], state["g"] = m0, g0
         if proposal:
             state["group"] = group
+            state["coef"] = coef.astype(dt_)
+        if G:
+            state["w"] = weight.astype(dt_)
         out = dict(x=state["x"], alive=state["alive"], srun=state["srun"], lr=state["lr"])
 
         def body(carry):
-            k, s = carry
+            k, s, acc = carry
             for j in range(unroll):
-                s = one_step(k + j, s, key, alpha)
-            return k + unroll, s
+                s, eps, live = one_step(k + j, s, key, alpha)
+                if G:
+                    acc = accumulate_step(acc, k + j, s, eps, live)
+            return k + unroll, s, acc
 
         def take(s, order):
             return {name: (v[:, order] if v.ndim == 2 else v[order]) for name, v in s.items()}
 
         k = jnp.asarray(k0, jnp.int32)
+        acc = (dict(num=jnp.zeros((G, N, kdim), dt_), den=jnp.zeros((G, N), dt_), dc=jnp.zeros((G, N), dt_))
+               if G else {})
         for i, _w in enumerate(widths):
             nxt = widths[i + 1] if i + 1 < len(widths) else 0
 
             def cond(carry, nxt=nxt):
-                kk, s = carry
+                kk, s, _ = carry
                 cnt = jnp.sum(s["alive"].astype(jnp.int32))
                 return (kk < N) & (cnt > nxt)
 
-            k, state = lax.while_loop(cond, body, (k, state))
+            k, state, acc = lax.while_loop(cond, body, (k, state, acc))
             slot = state["slot"]
             for name in out:
                 v = state[name]
@@ -256,7 +291,9 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         term = jnp.where(exited, jnp.asarray(eta, dt_), psi_v(xf))
         cost = out["srun"] + term
         finite = jnp.all(jnp.isfinite(xf), axis=0) & jnp.isfinite(cost)
-        return cost, exited, out["lr"], finite
+        if G and ndev > 1:
+            acc = {name: lax.psum(v, "paths") for name, v in acc.items()}
+        return cost, exited, out["lr"], finite, acc
 
     if ndev == 1:
         fn = local
@@ -264,15 +301,19 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         mesh = Mesh(np.asarray(jax.devices()[:ndev]), ("paths",))
         ps = PartitionSpec("paths")
         fn = jax.shard_map(local, mesh=mesh,
-                           in_specs=(ps, ps, ps, PartitionSpec(), PartitionSpec(), PartitionSpec(), ps),
-                           out_specs=(ps, ps, ps, ps), check_vma=False)
+                           in_specs=(ps, ps, ps, PartitionSpec(), PartitionSpec(), PartitionSpec(), ps, ps, ps),
+                           out_specs=(ps, ps, ps, ps, PartitionSpec()), check_vma=False)
 
-    def rollout(x_start, alive0, ids, k0, key, alpha=None, group=None):
+    def rollout(x_start, alive0, ids, k0, key, alpha=None, group=None, coef=None, weight=None):
         if alpha is None:
             alpha = jnp.zeros((1, 1, game.k), dt_)
         if group is None:
             group = jnp.zeros(x_start.shape[0], jnp.int32)
-        cost, exited, lr, finite = fn(x_start, alive0, ids, k0, key, alpha, group)
-        return RolloutOutput(cost=cost, exited=exited, log_lr=lr, finite=finite)
+        if coef is None:
+            coef = jnp.ones(x_start.shape[0], dt_)
+        if weight is None:
+            weight = jnp.zeros(x_start.shape[0], dt_)
+        cost, exited, lr, finite, acc = fn(x_start, alive0, ids, k0, key, alpha, group, coef, weight)
+        return RolloutOutput(cost=cost, exited=exited, log_lr=lr, finite=finite, sums=acc if G else None)
 
     return rollout

@@ -10,7 +10,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from .common import Settings
-from .paper import paper_exp1, paper_exp2, pe_rv_sweep, pe_trajectories, theorem3
+from .importance_cl import is_exp2
+from .paper import paper_exp1, paper_exp2, pe_rv_sweep, pe_trajectories, theorem3, theorem3_pe
 
 
 def _pde(name: str) -> Callable:
@@ -37,6 +38,8 @@ EXPERIMENTS: dict[str, Callable[[Settings], dict]] = {
     "pe-trajectories": pe_trajectories,
     "pe-rv-sweep": pe_rv_sweep,
     "theorem3": theorem3,
+    "theorem3-pe": theorem3_pe,
+    "is-exp2": is_exp2,
     "pe-value-map": _pde("pe_value_map"),
     "pde-compare": _pde("pde_compare"),
 }

@@ -137,33 +137,14 @@ def pe_rv_sweep(s: Settings) -> dict:
     return res
 
 
-def theorem3(s: Settings) -> dict:
-    """Theorem 3 (disturbance attenuation): against adversaries of bounded energy δ,
-    E[φ + ∫(½uᵀu + V)] ≤ E*[…] + (γ²/2)(δ − δ_γ), checked with Monte Carlo errors."""
+def _theorem3_table(s: Settings, experiment: str, game, x0, gamma2: float, adversaries, fig_name: str) -> dict:
+    """Run every adversary against u* and check the bound with paired (common-random-number) errors."""
     runs, samples = s.get("runs", 100), s.get("samples", 10_000)
     store = RunStore(s.out, s.resume or s.report_only)
-    game = _unicycle(s, gamma2=3.0, eta=1.0)
-    g2 = float(game.params["gamma2"])
-    rng = np.random.default_rng(s.seed + 17)
-    phase = rng.uniform(0, 2 * np.pi, size=2)
-    freq = rng.uniform(0.5, 2.0, size=2)
-
-    def random_adv(x, t):
-        import jax.numpy as jnp
-
-        return 0.15 * jnp.sin(jnp.asarray(freq, x.dtype) * t + jnp.asarray(phase, x.dtype))
-
-    def constant_adv(x, t):
-        import jax.numpy as jnp
-
-        return jnp.asarray([-0.1, 0.1], x.dtype)
-
-    adversaries = [("saddle", "saddle"), ("saddle x0.5", Scaled(0.5)), ("saddle x1.5", Scaled(1.5)),
-                   ("none", "none"), ("constant", Feedback(constant_adv, name="constant")),
-                   ("random", Feedback(random_adv, name="random"))]
+    g2 = float(gamma2)
     rows = {}
     for name, adv in adversaries:
-        ro = run_series(store, name, game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed, adversary=adv,
+        ro = run_series(store, name, game, x0, runs=runs, samples=samples, seed=s.seed, adversary=adv,
                         bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only)
         rows[name] = ro
     star = rows["saddle"]
@@ -182,17 +163,73 @@ def theorem3(s: Settings) -> dict:
                            delta=delta, bound=bound, margin=bound - perf, margin_stderr=se,
                            holds=None if name == "saddle" else bool(bound - perf >= -2 * se),
                            failure_probability=ro.failure_probability, ci=list(ro.ci))
+        # The theorem is about the exact saddle policies; the played ones are Monte Carlo estimates
+        # whose zero-mean noise adds Var[û], Var[v̂] to the measured energies.  Subtracting the
+        # recorded noise energies (from each decision's standard errors) is the first-order correction.
+        if np.all(np.isfinite(star.adversary_noise_energy)) and np.all(np.isfinite(ro.adversary_noise_energy)):
+            c_star = (star.agent_cost - star.agent_noise_energy) - g2 / 2 * (star.adversary_energy
+                                                                             - star.adversary_noise_energy)
+            c_ro = (ro.agent_cost - ro.agent_noise_energy) - g2 / 2 * (ro.adversary_energy - ro.adversary_noise_energy)
+            dc = c_star - c_ro
+            sec = float(np.std(dc, ddof=1) / np.sqrt(ro.runs)) if name != "saddle" else 0.0
+            table[name].update(
+                agent_noise_energy=float(np.mean(ro.agent_noise_energy)),
+                adversary_noise_energy=float(np.mean(ro.adversary_noise_energy)),
+                margin_noise_corrected=float(np.mean(dc)), margin_noise_corrected_stderr=sec,
+                holds_noise_corrected=None if name == "saddle" else bool(np.mean(dc) >= -2 * sec))
     fig, ax = plt.subplots(figsize=(6, 4))
     names = list(table)
     ax.errorbar(range(len(names)), [table[n]["performance"] for n in names],
-                yerr=[2 * table[n]["performance_stderr"] for n in names], fmt="o", label="E[φ + ∫(½uᵀu + V)] under (u*, v)")
+                yerr=[2 * table[n]["performance_stderr"] for n in names], fmt="o", label="E[φ + ∫(½uᵀRu + V)] under (u*, v)")
     ax.plot(range(len(names)), [table[n]["bound"] for n in names], "r_", ms=25, mew=2, label="Theorem 3 bound")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=20, fontsize=8)
     ax.set_ylabel("agent's performance")
     ax.legend(fontsize=8)
-    ax.set_title(f"Theorem 3, unicycle $\\gamma^2$={g2:g}, $\\eta$={game.eta:g}", fontsize=9)
-    res = dict(experiment="theorem3", runs=runs, samples=samples, gamma2=g2, perf_star=perf_star, delta_gamma=delta_g,
-               table=table, figures=[_save(fig, s, "theorem3.png")], provenance=provenance(s))
+    ax.set_title(f"Theorem 3, {game.name}, $\\gamma^2$={g2:g}, $\\eta$={game.eta:g}", fontsize=9)
+    res = dict(experiment=experiment, game=game.describe(), runs=runs, samples=samples, gamma2=g2, perf_star=perf_star,
+               delta_gamma=delta_g, table=table, figures=[_save(fig, s, fig_name)], provenance=provenance(s))
     write_results(s.out, res)
     return res
+
+
+def _sine_adversary(seed: int, amplitude: float):
+    rng = np.random.default_rng(seed + 17)
+    phase = rng.uniform(0, 2 * np.pi, size=2)
+    freq = rng.uniform(0.5, 2.0, size=2)
+
+    def random_adv(x, t):
+        import jax.numpy as jnp
+
+        return amplitude * jnp.sin(jnp.asarray(freq, x.dtype) * t + jnp.asarray(phase, x.dtype))
+
+    return random_adv
+
+
+def _constant_adversary(value):
+    def constant_adv(x, t):
+        import jax.numpy as jnp
+
+        return jnp.asarray(value, x.dtype)
+
+    return constant_adv
+
+
+def theorem3(s: Settings) -> dict:
+    """Theorem 3 (disturbance attenuation) on the unicycle: against adversaries of bounded energy δ,
+    E[φ + ∫(½uᵀu + V)] ≤ E*[…] + (γ²/2)(δ − δ_γ), checked with Monte Carlo errors."""
+    game = _unicycle(s, gamma2=3.0, eta=1.0)
+    adversaries = [("saddle", "saddle"), ("saddle x0.5", Scaled(0.5)), ("saddle x1.5", Scaled(1.5)),
+                   ("none", "none"), ("constant", Feedback(_constant_adversary([-0.1, 0.1]), name="constant")),
+                   ("random", Feedback(_sine_adversary(s.seed, 0.15), name="random"))]
+    return _theorem3_table(s, "theorem3", game, UNICYCLE_X0, game.params["gamma2"], adversaries, "theorem3.png")
+
+
+def theorem3_pe(s: Settings) -> dict:
+    """Theorem 3 on pursuit–evasion (γ² = r_v², R_u = I), where the Monte Carlo policies are accurate
+    (ESS ≈ 0.95 of the samples): the same bound, the same adversary families."""
+    game = _pe(s)
+    adversaries = [("saddle", "saddle"), ("saddle x0.5", Scaled(0.5)), ("saddle x1.5", Scaled(1.5)),
+                   ("none", "none"), ("constant", Feedback(_constant_adversary([-0.1, -0.1]), name="constant")),
+                   ("random", Feedback(_sine_adversary(s.seed, 0.15), name="random"))]
+    return _theorem3_table(s, "theorem3-pe", game, PE_X0, game.params["rv2"], adversaries, "theorem3_pe.png")

@@ -73,16 +73,18 @@ class RunStore:
 
 def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, samples: int, seed: int,
                agent="saddle", adversary="saddle", bridge: bool = True, progress: bool = True,
-               batch: int = 10, importance: bool = False, report_only: bool = False) -> Rollouts:
+               batch: int = 10, importance=False, report_only: bool = False) -> Rollouts:
     """Simulate (or resume) one series of runs and return it rebuilt from the store.
 
     With ``report_only`` nothing is simulated: the series is rebuilt from the runs already
     stored with index below ``runs`` (the progress of an unfinished experiment)."""
+    from ..closed_loop import warm_start_of
     from ..policies import as_policy
 
+    warm = warm_start_of(importance)
     meta = dict(game=game.describe(), x0=[float(v) for v in x0], samples=int(samples), seed=int(seed),
                 agent=as_policy(agent, "agent").name, adversary=as_policy(adversary, "adversary").name,
-                bridge=bool(bridge), importance=bool(importance))
+                bridge=bool(bridge), importance=False if warm is None else warm.describe())
     done = store.done(series)
     if report_only:
         if not any(r < runs for r in done):
@@ -101,7 +103,7 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
         if any(r not in done for r in range(runs)):
             simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary,
                      bridge=bridge, progress=progress, batch=batch, on_batch=on_batch,
-                     skip=[r for r in range(runs) if r in done], importance=importance)
+                     skip=[r for r in range(runs) if r in done], importance=warm)
     stored = store.done(series)
     records = [stored[r] for r in sorted(stored) if r < runs]
     ro = Rollouts.from_records(records, dict(meta, seconds=0.0), game.steps, game.n)
