@@ -140,3 +140,12 @@ def test_report_only_rebuilds_from_stored_runs(tmp_path):
     assert got["series"]["pe"]["runs"] == 3
     assert got["series"]["pe"]["failed"] == ref["series"]["pe"]["failed"][:3]
     assert (out / "runs.jsonl").read_text().count("\n") == 4  # nothing simulated, nothing deleted
+
+
+def test_rv_sweep_has_pde_reference(tmp_path):
+    out = tmp_path / "sweep"
+    assert main(["experiment", "pe-rv-sweep", "--out", str(out), "--runs", "2", "--set", "rv=2", *SMALL]) == 0
+    r = json.loads((out / "results.json").read_text())
+    p, err = r["pde_failure_probability"][0], r["pde_error"][0]
+    assert 0 < p < 1 and 0 <= err < 0.05
+    assert r["series"]["rv=2"]["runs"] == 2 and (out / "pe_rv_sweep.png").exists()

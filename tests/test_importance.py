@@ -331,6 +331,7 @@ def test_defensive_mixture_gaussian_and_update(gauss):
     run_ids, active = np.arange(R), np.ones(R, bool)
     mom = path_moments(gauss, x, 0, run_ids, active, key, state.alpha, GS, defensive=0.3)
     assert np.all(mom["replay_mismatch"] < 1e-4)
+    np.testing.assert_allclose(mom["den"], 1.0, rtol=1e-5)  # no exits: every replayed path runs every step
     share = mom["dc"] / mom["den"]  # weight share of the proposal-drawn paths at each step
     assert np.all((share > 0) & (share < 1))
     state = warm.update(state, x, 0, run_ids, active, key)

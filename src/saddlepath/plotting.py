@@ -68,8 +68,8 @@ def plot_pursuit_runs(ax, trajectories, failed, rho: float, start=(0.3, 0.3), ti
 
 def plot_pfail_curve(ax, xs, ps, cis, label="saddle point", xlabel="$r_v$"):
     ps = np.asarray(ps)
-    lo = ps - np.asarray([c[0] for c in cis])
-    hi = np.asarray([c[1] for c in cis]) - ps
+    lo = np.maximum(ps - np.asarray([c[0] for c in cis]), 0.0)  # rounding at p = 0 or 1
+    hi = np.maximum(np.asarray([c[1] for c in cis]) - ps, 0.0)
     ax.errorbar(xs, ps, yerr=[lo, hi], fmt="o-", capsize=3, label=label)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("$P_{fail}$ (evader captured)")

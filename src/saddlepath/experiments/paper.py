@@ -27,7 +27,7 @@ PAPER = {"exp1_gamma2_2": 0.90, "exp1_gamma2_7": 0.64, "exp2_aware": 0.23, "exp2
 def _build(factory, s: Settings, fixed: tuple[str, ...], **defaults):
     """The example with the experiment's own parameters and the user's ``--set`` overrides;
     overriding a parameter the experiment fixes or sweeps is refused (it would mislabel results)."""
-    over = {k: v for k, v in (s.overrides or {}).items() if k != "rv"}
+    over = {k: v for k, v in (s.overrides or {}).items() if k not in ("rv", "pde")}
     clash = sorted(set(over) & set(fixed))
     if clash:
         raise ValueError(f"--set {', '.join(clash)}: this experiment fixes or sweeps that parameter")
@@ -112,12 +112,15 @@ PE_RV = (1.1, 1.25, 1.5, 2.0, 3.0)
 
 
 def pe_rv_sweep(s: Settings) -> dict:
-    """Pursuit–evasion: P_fail of the evader against r_v (400 runs per point in the paper)."""
+    """Pursuit–evasion: P_fail of the evader against r_v (400 runs per point in the paper), with the PDE's.
+
+    The PDE gives P_fail under the exact saddle point at each r_v (``--set pde=false`` skips it)."""
     runs, samples = s.get("runs", 400), s.get("samples", 10_000)
     store = RunStore(s.out, s.resume or s.report_only)
     rvs = tuple(float(v) for v in np.atleast_1d((s.overrides or {}).get("rv", PE_RV)))
     res = dict(experiment="pe-rv-sweep", runs=runs, samples=samples, r_v=list(rvs), series={})
-    ps, cis = [], []
+    with_pde = bool((s.overrides or {}).get("pde", True))
+    ps, cis, pde_p, pde_err = [], [], [], []
     for rv in rvs:
         game = _pe(s, fixed=("rv2",), rv2=rv * rv)
         ro = run_series(store, f"rv={rv:g}", game, PE_X0, runs=runs, samples=samples, seed=s.seed, bridge=s.bridge,
@@ -125,12 +128,26 @@ def pe_rv_sweep(s: Settings) -> dict:
         res["series"][f"rv={rv:g}"] = dict(series_summary(ro), lam=game.lam)
         ps.append(ro.failure_probability)
         cis.append(ro.ci)
+        if with_pde:  # the exact saddle point's P_fail, an independent reference (seconds per point)
+            from .pde_validation import saddle_failure_probability
+
+            p, err = saddle_failure_probability(game, PE_X0)
+            pde_p.append(p)
+            pde_err.append(err)
+            lo, hi = ro.ci
+            res["series"][f"rv={rv:g}"].update(pde_failure_probability=p, pde_error=err,
+                                                pde_in_ci=bool(lo - err <= p <= hi + err))
     fig, ax = plt.subplots(figsize=(5.5, 4))
     plotting.plot_pfail_curve(ax, rvs, ps, cis, label=f"saddle point, {runs} runs/point (95% Wilson)")
+    if with_pde:
+        ax.plot(rvs, pde_p, "k--", lw=1, label="PDE, exact saddle point")
     ax.legend(fontsize=8)
     ax.set_title("evader's failure probability against the pursuer's cost weight", fontsize=9)
     res["failure_probability"] = ps
     res["ci"] = [list(c) for c in cis]
+    if with_pde:
+        res["pde_failure_probability"] = pde_p
+        res["pde_error"] = pde_err
     res["figures"] = [_save(fig, s, "pe_rv_sweep.png")]
     res["provenance"] = provenance(s)
     write_results(s.out, res)
@@ -216,8 +233,10 @@ def _constant_adversary(value):
 
 
 def theorem3(s: Settings) -> dict:
-    """Theorem 3 (disturbance attenuation) on the unicycle: against adversaries of bounded energy δ,
-    E[φ + ∫(½uᵀu + V)] ≤ E*[…] + (γ²/2)(δ − δ_γ), checked with Monte Carlo errors."""
+    """Theorem 3 (disturbance attenuation) on the unicycle, γ² = 3, η = 1, against six adversaries.
+
+    Against adversaries of bounded energy δ, E[φ + ∫(½uᵀu + V)] ≤ E*[…] + (γ²/2)(δ − δ_γ), checked
+    with Monte Carlo errors (raw, and with the estimated controls' noise energy removed)."""
     game = _unicycle(s, gamma2=3.0, eta=1.0)
     adversaries = [("saddle", "saddle"), ("saddle x0.5", Scaled(0.5)), ("saddle x1.5", Scaled(1.5)),
                    ("none", "none"), ("constant", Feedback(_constant_adversary([-0.1, 0.1]), name="constant")),
@@ -226,8 +245,9 @@ def theorem3(s: Settings) -> dict:
 
 
 def theorem3_pe(s: Settings) -> dict:
-    """Theorem 3 on pursuit–evasion (γ² = r_v², R_u = I), where the Monte Carlo policies are accurate
-    (ESS ≈ 0.95 of the samples): the same bound, the same adversary families."""
+    """Theorem 3 on pursuit–evasion (γ² = r_v²), where the Monte Carlo policies are accurate.
+
+    ESS ≈ 0.95 of the samples; the same bound and the same adversary families as ``theorem3``."""
     game = _pe(s)
     adversaries = [("saddle", "saddle"), ("saddle x0.5", Scaled(0.5)), ("saddle x1.5", Scaled(1.5)),
                    ("none", "none"), ("constant", Feedback(_constant_adversary([-0.1, -0.1]), name="constant")),

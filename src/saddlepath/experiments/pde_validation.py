@@ -122,6 +122,19 @@ def pde_pair(game, half_width: float, h: float, time_steps: int | None = None, *
     return fine, coarse
 
 
+def saddle_failure_probability(game: Game, x0: Sequence[float], h: float = 0.02) -> tuple[float, float]:
+    """P_fail from ``x0`` at ``t0`` under the exact saddle point, from the PDE (spacing ``h``), and its
+    error estimate ``|fine − coarse|`` from the refinement pair (spacing ``2h``)."""
+    hw = _default_half_width(game)
+    fine, coarse = pde_pair(game, hw, h)
+    bounds = [(-hw, hw)] * 2
+    x = np.asarray(x0, dtype=float)
+    p = [float(pde.failure_probability(game, bounds, sol.grid.shape, policy="saddle", solution=sol,
+                                       time_steps=sol.info["time_steps"]).probability(x, float(game.t0)))
+         for sol in (fine, coarse)]
+    return p[0], abs(p[0] - p[1])
+
+
 def pe_value_map(out_dir: str | Path, *, h: float = 0.02, half_width: float | None = None, t: float | None = None,
                  x0: Sequence[float] = (0.3, 0.3), time_steps: int | None = None, view: float = 1.0,
                  quiver: int = 21, game: Game | None = None, **game_kw: Any) -> dict:
