@@ -138,7 +138,7 @@ def pe_rv_sweep(s: Settings) -> dict:
             res["series"][f"rv={rv:g}"].update(pde_failure_probability=p, pde_error=err,
                                                 pde_in_ci=bool(lo - err <= p <= hi + err))
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    plotting.plot_pfail_curve(ax, rvs, ps, cis, label=f"saddle point, {runs} runs/point (95% Wilson)")
+    plotting.plot_pfail_curve(ax, rvs, ps, cis, label=f"closed loop, {runs} runs/point, {samples} samples (95% Wilson)")
     if with_pde:
         ax.plot(rvs, pde_p, "k--", lw=1, label="PDE, exact saddle point")
     ax.legend(fontsize=8)
