@@ -199,6 +199,14 @@ def _theorem3_table(s: Settings, experiment: str, game, x0, gamma2: float, adver
     ax.errorbar(range(len(names)), [table[n]["performance"] for n in names],
                 yerr=[2 * table[n]["performance_stderr"] for n in names], fmt="o", label="E[φ + ∫(½uᵀRu + V)] under (u*, v)")
     ax.plot(range(len(names)), [table[n]["bound"] for n in names], "r_", ms=25, mew=2, label="Theorem 3 bound")
+    if all("margin_noise_corrected" in table[n] for n in names):
+        # the same with the estimated controls' Monte Carlo noise energy removed (first order)
+        perf_c = [table[n]["performance"] - table[n]["agent_noise_energy"] for n in names]
+        bound_c = [perf_c[i] + table[n]["margin_noise_corrected"] for i, n in enumerate(names)]
+        ax.plot(np.arange(len(names)) + 0.25, perf_c, "s", mfc="none", color="C2",
+                label="same, noise energy of û removed")
+        ax.plot(np.arange(len(names)) + 0.25, bound_c, "_", color="C2", ms=18, mew=2,
+                label="bound, noise energies removed")
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, rotation=20, fontsize=8)
     ax.set_ylabel("agent's performance")
