@@ -83,9 +83,10 @@ gain (ESS 2289 against 7820 without, plain 444).
 In the closed loop of the paper's Experiment 2 (γ² = 3, η = 1) open-loop warm
 starts at 10³ samples per decision make the agent *worse*: the first decisions'
 paths almost all exit, the cross-entropy update follows the quick-exit mode, and
-the agent steers into the wall (P_fail 1.0 over 10 runs, against 0.8 for the
-plain estimator at 10³ and 0.14 at 10⁴), with or without a defensive share or a
-10⁴-sample warm-up at the start.  An open-loop sequence learnt from a handful of
+the agent steers into the wall (P_fail 0.94 over 100 runs with ρ = 0.1 and a
+3 × 10⁴-path warm-up, against 0.74 for the plain estimator at 10³ and 0.14 at
+10⁴; ``saddlepath experiment is-exp2``), with or without a defensive share or a
+warm-up.  An open-loop sequence learnt from a handful of
 paths cannot find a mode it never sampled; this game needs a better-informed
 (state-feedback) proposal.
 """
