@@ -353,10 +353,6 @@ class _Kernel:
         gain = _gain_u(game, sqrt_dt)
         R, S = runs, samples
 
-        def ids_of(run_ids):
-            return (run_ids.astype(jnp.uint32)[:, None] * jnp.uint32(S)
-                    + jnp.arange(S, dtype=jnp.uint32)[None, :])
-
         def weights(x, k0, run_ids, active, key, alpha):
             x = x.astype(dt_)
             xs, ids, valid, group = batch_paths(x, run_ids, active, S, P_pad)
@@ -374,7 +370,10 @@ class _Kernel:
             alpha = alpha.astype(dt_)
             k0 = jnp.asarray(k0, jnp.int32)
             t = jnp.asarray(t0, dt_) + k0.astype(dt_) * jnp.asarray(dt, dt_)
-            ids = ids_of(run_ids)
+            # the estimator's own batch layout: path ids, mixture components (one computation, sliced)
+            xs, ids_f, valid, group = batch_paths(x, run_ids, active, S, P_pad)
+            coef_f = mixture_coef(S, n_plain, R, P_pad, dt_)
+            ids, coef = ids_f[:P].reshape(R, S), coef_f[:P].reshape(R, S)
             lse = jax.nn.logsumexp(logw, axis=1)  # (R,)
             has = jnp.isfinite(lse) & active
             lse_safe = jnp.where(has, lse, 0.0)
@@ -382,7 +381,6 @@ class _Kernel:
             # --- diagnostics of the whole sample: the IS estimate and, from the same
             # samples, what the plain estimator's ESS and stderr would be
             a0 = alpha[:, jnp.minimum(k0, N - 1)]
-            coef = mixture_coef(S, n_plain, R, R * S, dt_).reshape(R, S)
             eps0 = (sprandom.normals(key, ids.reshape(-1), k0, kdim, dt_).reshape(R, S, kdim)
                     + coef[..., None] * a0[:, None, :] * sqrt_dt)
             m = jnp.einsum("rs,rsk->rk", p, eps0)
@@ -411,9 +409,8 @@ class _Kernel:
             distinct = 1 + jnp.sum(idx[:, 1:] != idx[:, :-1], axis=1)
             drawn = jnp.zeros((R, S), dt_).at[jnp.arange(R)[:, None], idx].add(1.0 / K)
             drawn = jnp.where(has[:, None] & jnp.isfinite(logw), drawn, 0.0)
-            xs, ids_f, valid, group = batch_paths(x, run_ids, active, S, P_pad)
             w = jnp.concatenate([drawn.reshape(-1), jnp.zeros(P_pad - P, dt_)]) if P_pad > P else drawn.reshape(-1)
-            o = replayer(xs, valid & (w > 0), ids_f, k0, key, alpha, group, mixture_coef(S, n_plain, R, P_pad, dt_), w)
+            o = replayer(xs, valid & (w > 0), ids_f, k0, key, alpha, group, coef_f, w)
             # replay check: the replayed paths must reproduce the weights they were drawn with
             lr_re = mixture_log_lr(o.log_lr[:P], S, n_plain).reshape(R, S)
             logw_re = -o.cost[:P].reshape(R, S) / lam + lr_re
