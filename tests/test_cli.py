@@ -59,6 +59,12 @@ def test_simulate_importance_options(capsys):
         main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--defensive", "0.2"])
     assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--importance", "--defensive", "1.5"]) == 2
     assert "defensive must be in [0, 1)" in capsys.readouterr().err
+    # one fixed state-feedback proposal (minimum action + tracking)
+    assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--json", "--tracking", "50"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["importance"] is True and d["runs"] == 2
+    with pytest.raises(SystemExit, match="stiffness"):
+        main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--tracking", "-1"])
 
 
 def _experiment(out: Path, *extra: str):

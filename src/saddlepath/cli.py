@@ -43,16 +43,25 @@ def _overrides(items: list[str] | None) -> dict:
     return out
 
 
-def _importance(args):
+def _importance(args, game=None, x=None):
     """``simulate``'s ``importance`` argument from the command line."""
-    if not args.importance:
-        if args.defensive is not None or args.warmup:
-            raise SystemExit("--defensive and --warmup need --importance")
-        return False
     from .closed_loop import DEFAULT_DEFENSIVE
-    from .importance import WarmStart
 
     d = DEFAULT_DEFENSIVE if args.defensive is None else args.defensive
+    if args.tracking is not None:
+        if args.warmup:
+            raise SystemExit("--warmup applies to --importance (warm starts), not to --tracking")
+        if not (args.tracking >= 0):
+            raise SystemExit(f"--tracking must be a stiffness >= 0, got {args.tracking}")
+        from .action import tracking_proposal
+
+        return tracking_proposal(game, x, stiffness=args.tracking, defensive=d)
+    if not args.importance:
+        if args.defensive is not None or args.warmup:
+            raise SystemExit("--defensive and --warmup need --importance or --tracking")
+        return False
+    from .importance import WarmStart
+
     return WarmStart(defensive=d, warmup=args.warmup)
 
 
@@ -98,9 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adversary", default="saddle", choices=("saddle", "none"), help="adversary policy")
     p.add_argument("--importance", action="store_true", help="warm-started importance sampling for the decisions")
     p.add_argument("--defensive", type=float, default=None,
-                   help="with --importance: share of the paths drawn from the plain law (default 0.1)")
+                   help="with --importance or --tracking: share of the paths drawn from the plain law (default 0.1)")
     p.add_argument("--warmup", type=int, default=0,
                    help="with --importance: refinement iterations at each run's first decision (default 0)")
+    p.add_argument("--tracking", type=float, default=None, metavar="STIFFNESS",
+                   help="importance sampling with one state-feedback proposal for every decision: the "
+                        "minimum-action path from the start state and LQR tracking of it, with this extra "
+                        "stiffness (1/(unit^2 s), e.g. 100; 0 = the state cost's curvature only); see saddlepath.action")
     p.add_argument("--batch", type=int, default=None, help="runs advanced together per compiled step")
     p.add_argument("--figure", type=Path, default=None, help="write a PNG of the trajectories here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -186,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
 
         ro = simulate(game, x, runs=args.runs, samples=samples, seed=args.seed, agent=args.agent,
                       adversary=args.adversary, bridge=not args.no_bridge, batch=args.batch,
-                      progress=not args.no_progress, importance=_importance(args))
+                      progress=not args.no_progress, importance=_importance(args, game, x))
     except (ValueError, FloatingPointError) as e:
         print(f"saddlepath: error: {e}", file=sys.stderr)
         return 2

@@ -178,7 +178,11 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         that ``batch × samples <= 2·10⁶`` paths).
     importance: warm-started importance sampling (:mod:`saddlepath.importance`): ``True`` for the
         default :class:`~saddlepath.importance.WarmStart` (step 0.5, defensive share
-        :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings.
+        :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings; or one fixed
+        :class:`~saddlepath.importance.Proposal` used at every decision of every run (a
+        state-feedback law defined everywhere, e.g. :func:`saddlepath.action.tracking_proposal`;
+        a decision whose ESS falls below the proposal's ``min_ess`` is recomputed with the plain
+        estimator and counted in ``extra["fallbacks"]``).
     progress: show a progress bar over runs and steps.
     on_batch: called with each finished batch's :class:`Rollouts` (for
         incremental saving).
@@ -251,16 +255,18 @@ DEFAULT_DEFENSIVE = 0.1
 
 
 def warm_start_of(importance):
-    """``None`` (plain estimator), or the :class:`~saddlepath.importance.WarmStart` that ``importance`` asks for."""
-    from .importance import WarmStart
+    """``None`` (plain estimator), or the :class:`~saddlepath.importance.WarmStart` (or fixed
+    :class:`~saddlepath.importance.Proposal`) that ``importance`` asks for."""
+    from .importance import Proposal, WarmStart
 
     if importance is None or importance is False:
         return None
     if importance is True:
         return WarmStart(defensive=DEFAULT_DEFENSIVE)
-    if isinstance(importance, WarmStart):
+    if isinstance(importance, WarmStart | Proposal):
         return importance
-    raise TypeError(f"importance must be a bool or a saddlepath.importance.WarmStart, got {type(importance).__name__}")
+    raise TypeError("importance must be a bool, a saddlepath.importance.WarmStart or a fixed Proposal, "
+                    f"got {type(importance).__name__}")
 
 
 def _stepper(game: Game, R: int, samples: int, ag, ad, opts: EngineOptions, importance: bool):
@@ -379,9 +385,20 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     warm = wstate = None
     fallbacks = np.zeros(R, int)
     importance = warm_start_of(importance)
+    fixed = fixed_alpha = None
     if importance is not None and est is not None:
-        warm = importance
-        wstate = warm.init(game, R, samples, opts, k0=0, unaware=isinstance(ag, Unaware))
+        from .importance import Proposal
+
+        if isinstance(importance, Proposal):
+            fixed = get_estimator(game, R, samples, opts, unaware=isinstance(ag, Unaware), proposal=True,
+                                  feedback=importance.feedback, defensive=float(importance.defensive))
+            seq = importance.sequence(game, 0)
+            fixed_alpha = jnp.asarray(np.broadcast_to(seq, (R,) + seq.shape), dt_)
+            min_ess = float(importance.min_ess)
+            ess_key = "ess_unaware" if isinstance(ag, Unaware) else "ess"
+        else:
+            warm = importance
+            wstate = warm.init(game, R, samples, opts, k0=0, unaware=isinstance(ag, Unaware))
     x_j = jnp.asarray(x, dt_)
     alive_j = jnp.asarray(alive)
     ids_j = jnp.asarray(ids)
@@ -397,6 +414,16 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
             full, wstate = warm.decide(wstate, x_j, k, ids_j, alive_j, key_est)
             fallbacks += np.asarray(full["fallback"], int)
             res = {key: jnp.asarray(full[key]) for key in _RES_KEYS if key in full}
+        elif fixed is not None:
+            full = fixed(x_j, k, ids_j, alive_j, key_est, fixed_alpha)
+            bad = np.asarray(alive_j) & ~(np.asarray(full[ess_key]) >= min_ess)
+            if bad.any() and importance.fallback:  # degenerate proposal: the plain estimator for those runs
+                pres = est(x_j, k, ids_j, jnp.asarray(bad), key_est)
+                fallbacks += bad
+                b = jnp.asarray(bad)
+                full = {key: jnp.where(b.reshape((-1,) + (1,) * (full[key].ndim - 1)), pres[key], full[key])
+                        for key in _RES_KEYS if key in full}
+            res = {key: full[key] for key in _RES_KEYS if key in full}
         else:
             full = est(x_j, k, ids_j, alive_j, key_est)
             res = {key: full[key] for key in _RES_KEYS if key in full}
@@ -448,6 +475,6 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
                     failed=failed[sl], exit_time=np.where(failed, game.t0 + exit_step * game.dt, np.nan)[sl],
                     trajectories=traj[sl], agent_cost=agent_cost[sl], adversary_energy=energy[sl],
                     game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds,
-                    extra=dict(compile_seconds=compile_seconds, importance=bool(warm is not None),
-                               fallbacks=fallbacks[sl].tolist() if warm is not None else None),
+                    extra=dict(compile_seconds=compile_seconds, importance=bool(warm is not None or fixed is not None),
+                               fallbacks=fallbacks[sl].tolist() if (warm is not None or fixed is not None) else None),
                     agent_noise_energy=u_noise[sl], adversary_noise_energy=v_noise[sl])

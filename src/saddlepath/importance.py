@@ -89,6 +89,14 @@ the agent steers into the wall (P_fail 0.94 over 100 runs with ρ = 0.1 and a
 warm-up.  An open-loop sequence learnt from a handful of
 paths cannot find a mode it never sampled; this game needs a better-informed
 (state-feedback) proposal.
+
+That proposal is :func:`saddlepath.action.tracking_proposal`: the minimum-action
+path from the start (the Laplace approximation of the zero-variance proposal,
+found by L-BFGS through the dynamics) and LQR tracking of it, one global
+state-feedback law that ``simulate(..., importance=proposal)`` uses at every
+decision of every run.  :class:`WarmStart` can also start from it
+(``WarmStart(proposal=...)``: the feedback stays in the drift and the updates
+learn a per-run open-loop part on top).
 """
 
 from __future__ import annotations
@@ -155,6 +163,11 @@ class Proposal:
     def sequence(self, game: Game, k0: int) -> np.ndarray:
         """The open-loop part as an absolute-indexed ``(N, k)`` array (rows ``< k0`` unused)."""
         raise NotImplementedError  # pragma: no cover
+
+    def describe(self) -> dict:
+        """The settings, for results files (arrays and callables are named, not written)."""
+        return dict(proposal=type(self).__name__, defensive=float(self.defensive), min_ess=float(self.min_ess),
+                    fallback=bool(self.fallback), label=str(getattr(self, "label", "")))
 
 
 def _resolve_sequence(alpha, start: int | None, game: Game, k0: int) -> np.ndarray:
@@ -231,6 +244,7 @@ class Feedback(Proposal):
     min_ess: float = DEGENERATE_ESS
     fallback: bool = True
     defensive: float = 0.0
+    label: str = ""  #: a description for results files (the callable itself is not written)
 
     @property
     def feedback(self) -> Callable:  # type: ignore[override]
@@ -336,7 +350,7 @@ class _Kernel:
     diagnostics."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
-                 defensive: float = 0.0):
+                 defensive: float = 0.0, feedback: Callable | None = None):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
         n_plain = defensive_count(samples, defensive)
         dt_ = dtype_of(opts.dtype)
@@ -345,7 +359,7 @@ class _Kernel:
         P_pad = padded_paths(P, opts)
         K = int(replay)
         self.replay = K
-        rollout = build_rollout(game, P_pad, opts, proposal=True)
+        rollout = build_rollout(game, P_pad, opts, proposal=True, feedback=feedback)
         lam = float(game.lam)
         N, kdim = game.steps, game.k
         t0, dt = float(game.t0), float(game.dt)
@@ -363,7 +377,7 @@ class _Kernel:
             logw = jnp.where(ok, -o.cost[:P].reshape(R, S) / lam + lr, -jnp.inf)
             return logw, lr
 
-        replayer = build_rollout(game, P_pad, opts, proposal=True, accumulate=R)
+        replayer = build_rollout(game, P_pad, opts, proposal=True, feedback=feedback, accumulate=R)
 
         def moments(logw, log_lr, x, k0, run_ids, active, key, alpha):
             x = x.astype(dt_)
@@ -381,6 +395,8 @@ class _Kernel:
             # --- diagnostics of the whole sample: the IS estimate and, from the same
             # samples, what the plain estimator's ESS and stderr would be
             a0 = alpha[:, jnp.minimum(k0, N - 1)]
+            if feedback is not None:  # the first step's drift includes the feedback at the decision's state
+                a0 = a0 + jax.vmap(feedback, in_axes=(0, None))(x, t).astype(dt_)
             eps0 = (sprandom.normals(key, ids.reshape(-1), k0, kdim, dt_).reshape(R, S, kdim)
                     + coef[..., None] * a0[:, None, :] * sqrt_dt)
             m = jnp.einsum("rs,rsk->rk", p, eps0)
@@ -429,17 +445,17 @@ _KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _kernel(game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
-            defensive: float = 0.0) -> _Kernel:
+            defensive: float = 0.0, feedback: Callable | None = None) -> _Kernel:
     per_game = _KERNELS.setdefault(game, {})
-    key = (runs, samples, opts, int(replay), float(defensive))
+    key = (runs, samples, opts, int(replay), float(defensive), feedback)
     if key not in per_game:
-        per_game[key] = _Kernel(game, runs, samples, opts, replay, defensive)
+        per_game[key] = _Kernel(game, runs, samples, opts, replay, defensive, feedback)
     return per_game[key]
 
 
 def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: int,
                  opts: EngineOptions = EngineOptions(), replay: int = 1024, logw=None, log_lr=None,
-                 defensive: float = 0.0) -> dict:
+                 defensive: float = 0.0, feedback: Callable | None = None) -> dict:
     """Weighted noise moments and diagnostics of one batch (what :class:`WarmStart` uses).
 
     Arguments as for an :class:`~saddlepath.estimator.Estimator` call (``x (R, n)``,
@@ -467,10 +483,11 @@ def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: i
 
     ``logw`` and ``log_lr`` (``(R, samples)``: per-path ``−S/λ + log dP/dQ``, ``−inf`` for
     invalid paths, and ``log dP/dQ``) skip the rerun of the engine when the caller has them.
+    ``feedback`` is the state-feedback part of the proposal the paths were drawn with (if any).
     """
     x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
     R = x.shape[0]
-    ker = _kernel(game, R, int(samples), opts, replay, defensive)
+    ker = _kernel(game, R, int(samples), opts, replay, defensive, feedback)
     dt_ = ker.dtype
     args = (x, jnp.int32(k0), jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active, bool), jnp.uint32(key),
             jnp.asarray(alpha, dt_))
@@ -536,6 +553,13 @@ class WarmStart:
     defensive: share ``ρ`` of every run's paths drawn from the plain law (a defensive mixture,
         see :class:`Proposal`): an open-loop sequence follows one mode of the weight and can miss
         the others; the plain share keeps sampling them, and the weights stay below ``1/ρ``.
+    proposal: a :class:`Feedback` proposal to start from (e.g.
+        :func:`saddlepath.action.tracking_proposal`): its open-loop part is every run's initial
+        sequence and its state feedback stays in every decision's drift, ``α_r[k] + fb(x, t)``;
+        the updates learn the per-run open-loop part on top.  (For paths drawn with the drift the
+        update is the exact cross-entropy step; the defensive share's feedback term
+        ``E_p[(1 − c) fb(x_k)]`` is left out, which only shapes the proposal, never the estimates.)
+        A run whose decision falls back restarts from the proposal's sequence.
 
     Closed loop (``R`` runs)::
 
@@ -555,7 +579,8 @@ class WarmStart:
 
     def __init__(self, iterations: int = 0, refine_samples: int | None = None, step: float = 0.5, smooth: int = 5,
                  replay: int = 1024, min_ess: float = DEGENERATE_ESS, max_alpha: float = 1e3,
-                 defensive: float = 0.0, warmup: int = 0, warmup_samples: int | None = None):
+                 defensive: float = 0.0, warmup: int = 0, warmup_samples: int | None = None,
+                 proposal: Proposal | None = None):
         if not 0 < step <= 1:
             raise ValueError(f"step must be in (0, 1], got {step}")
         if int(iterations) < 0 or int(smooth) < 0 or int(replay) < 1:
@@ -573,12 +598,17 @@ class WarmStart:
             raise ValueError("warmup must be >= 0 and warmup_samples >= 2")
         self.warmup = int(warmup)
         self.warmup_samples = None if warmup_samples is None else int(warmup_samples)
+        if proposal is not None and not isinstance(proposal, Proposal):
+            raise TypeError(f"proposal must be a saddlepath.importance.Proposal, got {type(proposal).__name__}")
+        self.proposal = proposal
+        self.feedback = None if proposal is None else proposal.feedback
 
     def describe(self) -> dict:
         """The settings, for results files."""
         return dict(iterations=self.iterations, refine_samples=self.refine_samples, step=self.step,
                     smooth=self.smooth, replay=self.replay, min_ess=self.min_ess, max_alpha=self.max_alpha,
-                    defensive=self.defensive, warmup=self.warmup, warmup_samples=self.warmup_samples)
+                    defensive=self.defensive, warmup=self.warmup, warmup_samples=self.warmup_samples,
+                    **({} if self.proposal is None else {"proposal": self.proposal.describe()}))
 
     def __repr__(self) -> str:
         return "WarmStart(" + ", ".join(f"{k}={v!r}" for k, v in self.describe().items()) + ")"
@@ -592,6 +622,8 @@ class WarmStart:
         a = np.zeros((runs, N, k))
         if alpha is not None:
             a[:] = np.asarray(alpha, float)
+        elif self.proposal is not None:
+            a[:] = self.proposal.sequence(game, k0)
         return WarmState(game=game, runs=int(runs), samples=int(samples), opts=opts, alpha=a, k=int(k0),
                          unaware=bool(unaware))
 
@@ -649,7 +681,7 @@ class WarmStart:
         per_path = res is not None and "logw" in res and "log_lr" in res
         mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.replay,
                            logw=res["logw"] if per_path else None, log_lr=res["log_lr"] if per_path else None,
-                           defensive=self.defensive)
+                           defensive=self.defensive, feedback=self.feedback)
         new_alpha = self._apply(dataclasses.replace(state, alpha=a_used), mom, int(k0), active)
         entry = dict(k=int(k0), ess=mom["ess"], ess_plain=mom["ess_plain"], u_se=mom["u_se"],
                      u_se_plain=mom["u_se_plain"], distinct=mom["distinct"], replay_mismatch=mom["replay_mismatch"])
@@ -673,7 +705,7 @@ class WarmStart:
         for it in range(iterations):
             kk = sprandom.derive_key(int(key), stream, it)
             mom = path_moments(state.game, x, k0, run_ids, active, kk, a, samples, state.opts, self.replay,
-                               defensive=self.defensive)
+                               defensive=self.defensive, feedback=self.feedback)
             a = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active, step)
             essl.append(mom["ess"])
             essp.append(mom["ess_plain"])
@@ -699,11 +731,19 @@ class WarmStart:
             state = dataclasses.replace(state, warmed=True)
         state = self.refine(state, x, k0, run_ids, active, key)
         est = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware, proposal=True,
-                            defensive=self.defensive)
+                            feedback=self.feedback, defensive=self.defensive)
         res = jax.device_get(est(x, k0, run_ids, active, key, self.alpha(state)))
         bad = active_np & ~(np.asarray(res["ess"]) >= self.min_ess)
         a_used = state.alpha
-        if bad.any():
+        if bad.any() and self.feedback is not None:
+            # with a feedback part the zero sequence is not the plain law: the plain estimator decides
+            # for those runs, the update still learns from the batch drawn (consistent replay), and
+            # their sequences restart from the proposal's below
+            plain = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware)
+            pres = jax.device_get(plain(x, k0, run_ids, jnp.asarray(bad), key))
+            res = {kk: np.where(bad.reshape((-1,) + (1,) * (np.ndim(v) - 1)), pres[kk], v) if kk in pres else v
+                   for kk, v in res.items()}
+        elif bad.any():
             # the zero proposal is the plain estimator (same paths, same numbers): one compiled kernel
             a_used = state.alpha.copy()
             a_used[bad] = 0.0  # ... and those runs' sequences restart from the plain paths
@@ -713,4 +753,6 @@ class WarmStart:
         res["fallback"] = bad
         state = self.update(state, x, k0, run_ids, active, key, res=res, alpha=a_used)
         state.history[-1]["fallback"] = bad
+        if bad.any() and self.feedback is not None:
+            state.alpha[bad] = self.proposal.sequence(game, k0)
         return res, self.shift(state)

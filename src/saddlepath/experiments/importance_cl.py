@@ -1,7 +1,8 @@
 """Importance sampling in the closed loop (issue 5): paper Experiment 2's aware agent with far fewer samples.
 
 ``saddlepath experiment is-exp2 --out DIR [--runs 100] [--set is_samples=1000] [--set plain_samples=1000]
-[--set defensive=0.1] [--set warmup=3] [--set warmup_samples=10000] [--set reference=docs/results/paper-exp2]``
+[--set defensive=0.1] [--set warmup=3] [--set warmup_samples=10000] [--set reference=docs/results/paper-exp2]
+[--set tracking_samples=1000,500] [--set stiffness=100] [--set clearance=0.01]``
 
 Series (γ² = 3, η = 1, agent u*, adversary v*, seed as given):
 
@@ -9,6 +10,10 @@ Series (γ² = 3, η = 1, agent u*, adversary v*, seed as given):
   (:class:`saddlepath.importance.WarmStart`, step 0.5, defensive share ``defensive``,
   ``warmup`` refinement iterations of ``warmup_samples`` paths at each run's first decision)
   with ``is_samples`` paths per decision;
+* ``tracking S=…``: one fixed state-feedback proposal for every decision of every run,
+  :func:`saddlepath.action.tracking_proposal` (the minimum-action path from the start with
+  clearance ``clearance``, LQR tracking with ``stiffness``, defensive share ``defensive``, no
+  fallback), with ``tracking_samples`` paths per decision (batches of ``--batch`` runs);
 * ``plain S=…``: the plain estimator at ``plain_samples`` paths per decision (the
   same budget without importance sampling);
 * the reference: the plain estimator at 10⁴ paths, read from the ``exp2_aware``
@@ -27,13 +32,15 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ..action import minimum_action, tracking_proposal
 from ..closed_loop import DEFAULT_DEFENSIVE, Rollouts
 from ..importance import WarmStart
 from .common import Settings, provenance, series_summary, write_results
 from .paper import UNICYCLE_X0, _save, _unicycle
 from .store import RunStore, run_series
 
-_OWN = ("is_samples", "plain_samples", "defensive", "reference", "warmup", "warmup_samples")
+_OWN = ("is_samples", "plain_samples", "defensive", "reference", "warmup", "warmup_samples", "tracking_samples",
+        "stiffness", "clearance")
 
 
 def _reference(path: Path | None, runs: int) -> Rollouts | None:
@@ -64,6 +71,9 @@ def is_exp2(s: Settings) -> dict:
     game = _unicycle(game_s, gamma2=3.0, eta=1.0)
     warm = WarmStart(defensive=defensive, warmup=int(own.get("warmup", 3)),
                      warmup_samples=int(own.get("warmup_samples", 10_000)))
+    tracking_samples = [int(v) for v in np.atleast_1d(own.get("tracking_samples", 1000)) if int(v) > 0]
+    stiffness = float(own.get("stiffness", 100.0))
+    clearance = float(own.get("clearance", 0.01))
     series: dict[str, Rollouts] = {}
     for S in plain_samples:
         series[f"plain S={S}"] = run_series(store, f"plain S={S}", game, UNICYCLE_X0, runs=runs, samples=S, seed=s.seed,
@@ -73,11 +83,25 @@ def is_exp2(s: Settings) -> dict:
         series[f"importance S={S}"] = run_series(store, f"importance S={S}", game, UNICYCLE_X0, runs=runs, samples=S,
                                                  seed=s.seed, bridge=s.bridge, progress=s.progress,
                                                  batch=max(s.batch, 100), importance=warm, report_only=s.report_only)
+    tracking = None
+    if tracking_samples:
+        # one state-feedback law for every decision of every run: minimum-action path from the start + LQR
+        ma = minimum_action(game, np.asarray(UNICYCLE_X0, float), clearance=clearance)
+        tracking = tracking_proposal(game, UNICYCLE_X0, stiffness=stiffness, defensive=defensive, ma=ma)
+    for S in tracking_samples:
+        series[f"tracking S={S}"] = run_series(store, f"tracking S={S}", game, UNICYCLE_X0, runs=runs, samples=S,
+                                               seed=s.seed, bridge=s.bridge, progress=s.progress,
+                                               batch=s.batch, importance=tracking,
+                                               report_only=s.report_only)
     ref = _reference(Path(ref_dir) if ref_dir else None, runs)
     if ref is not None:
         series = {"plain S=10000 (paper-exp2)": ref, **series}
     res = dict(experiment="is-exp2", runs=runs, is_samples=is_samples, plain_samples=plain_samples,
                defensive=defensive, warm_start=warm.describe(), reference=str(ref_dir) if ref is not None else None,
+               tracking_samples=tracking_samples,
+               tracking=None if tracking is None else dict(
+                   tracking.describe(), stiffness=stiffness, clearance=clearance, action=ma.action,
+                   action_cost=ma.cost, action_kl=ma.kl, path=np.round(ma.path[::10, :2], 5).tolist()),
                series={})
     for name, ro in series.items():
         ess = np.asarray(ro.ess, float)
@@ -87,7 +111,7 @@ def is_exp2(s: Settings) -> dict:
     if ref is not None:
         r = res["series"]["plain S=10000 (paper-exp2)"]
         for name in series:
-            if name.startswith("importance"):
+            if name.startswith(("importance", "tracking")):
                 row = res["series"][name]
                 lo, hi = r["ci"]
                 row["vs_reference"] = dict(

@@ -1,0 +1,239 @@
+"""Minimum-action open-loop proposals: the most likely way to pay little (an initial proposal).
+
+The weight of a path under the plain law is ``exp(−S/λ)``, and by the
+Donsker–Varadhan / Boué–Dupuis variational formula
+
+    −log ξ = min_Q  E_Q[S/λ] + KL(Q ‖ P),      KL = E_Q[½ ∫ ‖α‖² dt]
+
+for a noise-channel drift ``α`` (``dx = f dt + Σ(α dt + dw)``).  Replacing the
+expectation by the noise-free path of the drifted system gives the *action*
+
+    A(α) = (1/λ) [Σ_k q_k V(x_k, t_k) Δ + η Σ_k (q_{k−1} − q_k) + q_N ψ(x_N)] + ½ Σ_k ‖α_k‖² Δ,
+    x_{k+1} = x_k + (f(x_k, t_k) + Σ(x_k, t_k) α_k) Δ,
+
+where the exit, a jump in the cost, is smoothed into a soft survival
+``q_k = sigmoid(min_{j≤k} d(x_j) / h)`` (``d`` the safe set's signed distance,
+``h`` a width: ``q`` is ½ on the boundary).  Its minimiser is the large-deviation (Laplace) approximation of
+the optimally controlled process, i.e. of the zero-variance proposal, and is
+found by L-BFGS (:func:`scipy.optimize.minimize`) with gradients through the
+dynamics (:func:`jax.value_and_grad` of a :func:`jax.lax.scan`), with a
+continuation ``h`` large → small so the walls are felt before they are sharp.
+
+Why it matters: where almost every plain path exits early (the unicycle games),
+the cross-entropy updates of :class:`saddlepath.importance.WarmStart` learn from
+the few paths a sample holds, i.e. the quick-exit mode, and can never find a mode
+they have not sampled; the minimum-action path *is* the surviving mode when it is
+the cheaper one.  It is a starting point only: the importance weights keep every
+estimate unbiased whatever the proposal, and a defensive share keeps the other
+modes sampled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+
+from .game import Game
+
+__all__ = ["MinimumAction", "minimum_action"]
+
+
+@dataclass(frozen=True)
+class MinimumAction:
+    """Result of :func:`minimum_action` at a decision ``(x, k0)``.
+
+    alpha: ``(N, k)`` absolute-indexed noise-channel drift (rows ``< k0`` zero), the layout of
+        :class:`saddlepath.importance.OpenLoop` and :class:`~saddlepath.importance.WarmStart`.
+    action: the minimised action ``A`` (nats) at the final width; ``cost`` its cost part
+        ``E[S]/λ`` and ``kl`` the control part ``½Σ‖α‖²Δ``.
+    survival: the soft survival ``q_N`` of the noise-free path at ``T``.
+    path: ``(N − k0 + 1, n)`` noise-free states of the drifted system from ``x``.
+    iterations: L-BFGS iterations over all widths; ``success`` whether the last stage converged.
+    """
+
+    alpha: np.ndarray
+    action: float
+    cost: float
+    kl: float
+    survival: float
+    path: np.ndarray
+    iterations: int
+    success: bool
+
+
+def _action_fn(game: Game, k0: int, width: float, barrier: float, clearance: float):
+    lam, eta, dt = float(game.lam), float(game.eta), float(game.dt)
+    t0 = float(game.t0)
+    N = game.steps
+    ts = jnp.asarray(t0 + dt * np.arange(k0, N), jnp.float32)
+    sd = game.safe_set.signed_distance
+
+    def rollout(x0, a):
+        def step(carry, inp):
+            x, dmin = carry
+            t, ak = inp
+            v = game.state_cost(x, t)
+            x1 = x + (game.drift(x, t) + game.Sigma_at(x, t) @ ak) * dt
+            d1 = sd(x1)
+            dmin1 = jnp.minimum(dmin, d1)
+            q, q1 = jax.nn.sigmoid(dmin / width), jax.nn.sigmoid(dmin1 / width)
+            c = q * v * dt + (q - q1) * eta
+            # the barrier: squared soft violation of the clearance, does not saturate inside the walls
+            b = (width * jax.nn.softplus((clearance - d1) / width)) ** 2 * dt
+            return (x1, dmin1), (c, b, x1)
+
+        (xN, dminN), (c, b, xs) = jax.lax.scan(step, (x0, sd(x0)), (ts, a))
+        qN = jax.nn.sigmoid(dminN / width)
+        cost = jnp.sum(c) + qN * game.terminal_cost(xN)
+        return cost, jnp.sum(b), qN, xs
+
+    def action(a_flat, x0):
+        a = a_flat.reshape(N - k0, game.k)
+        cost, b, qN, _ = rollout(x0, a)
+        kl = 0.5 * jnp.sum(a * a) * dt
+        return cost / lam + kl + barrier * b, (cost / lam, kl, qN)
+
+    return jax.jit(jax.value_and_grad(action, has_aux=True)), jax.jit(rollout)
+
+
+def minimum_action(game: Game, x, k0: int = 0, *, alpha0=None, widths=(0.05, 0.02, 0.01),
+                   survive: bool = True, barriers=(1e4, 1e5, 1e6), clearance: float = 0.01,
+                   maxiter: int = 200, tol: float = 1e-6) -> MinimumAction:
+    """The open-loop drift ``α`` minimising the smoothed action from ``(x, t0 + k0Δ)`` (see the module notes).
+
+    Parameters
+    ----------
+    game: the game (its λ, η, V, ψ, dynamics and safe set).
+    x: the decision's state ``(n,)``, inside the safe set.
+    k0: the decision's step.
+    alpha0: initial guess, ``(N, k)`` absolute-indexed or ``(N − k0, k)`` (default zero: the plain law).
+    widths: the soft-exit widths ``h`` of the continuation, in units of the signed distance; each stage
+        starts from the previous one's minimiser.
+    maxiter: L-BFGS iterations per stage.
+    tol: L-BFGS gradient tolerance.
+    """
+    x = np.asarray(x, float)
+    if x.shape != (game.n,):
+        raise ValueError(f"x must have shape (n,) = ({game.n},), got {x.shape}")
+    if not game.safe_set.contains(x):
+        raise ValueError(f"x={x.tolist()} is not inside the safe set")
+    N, kdim = game.steps, game.k
+    k0 = int(k0)
+    if not 0 <= k0 < N:
+        raise ValueError(f"k0 must be in [0, {N}), got {k0}")
+    if not widths or any(not (np.isfinite(h) and h > 0) for h in widths):
+        raise ValueError(f"widths must be positive numbers, got {widths}")
+    a = np.zeros((N - k0, kdim))
+    if alpha0 is not None:
+        a0 = np.asarray(alpha0, float)
+        if a0.shape == (N, kdim):
+            a0 = a0[k0:]
+        if a0.shape != (N - k0, kdim):
+            raise ValueError(f"alpha0 must have shape (N, k) = ({N}, {kdim}) or (N - k0, k) = ({N - k0}, {kdim}), "
+                             f"got {a0.shape}")
+        if not np.all(np.isfinite(a0)):
+            raise ValueError("alpha0 has non-finite entries")
+        a = a0.copy()
+    x0 = jnp.asarray(x, jnp.float32)
+    its, res, aux = 0, None, None
+    stages = list(zip(widths, barriers)) if survive else [(h, 0.0) for h in widths]
+    for h, beta in stages:
+        vg, rollout = _action_fn(game, k0, float(h), float(beta), float(clearance))
+
+        def fun(z, vg=vg):
+            (val, _), g = vg(jnp.asarray(z, jnp.float32), x0)
+            val, g = float(val), np.asarray(g, float)
+            if not (np.isfinite(val) and np.all(np.isfinite(g))):
+                raise FloatingPointError(f"the action is not finite (width {h}): check the dynamics and costs")
+            return val, g
+
+        res = scipy.optimize.minimize(fun, a.ravel(), jac=True, method="L-BFGS-B",
+                                      options=dict(maxiter=int(maxiter), gtol=tol))
+        its += int(res.nit)
+        a = res.x.reshape(N - k0, kdim)
+        (val, aux), _ = vg(jnp.asarray(a, jnp.float32).ravel(), x0)
+    cost, kl, qN = (float(v) for v in aux)
+    _, _, _, xs = rollout(x0, jnp.asarray(a, jnp.float32))
+    path = np.concatenate([x[None], np.asarray(xs, float)], axis=0)
+    full = np.zeros((N, kdim))
+    full[k0:] = a
+    return MinimumAction(alpha=full, action=float(val), cost=cost, kl=kl, survival=qN, path=path,
+                         iterations=its, success=bool(res.success))
+
+
+def tracking_gains(game: Game, ma: MinimumAction, k0: int = 0, stiffness: float = 0.0) -> np.ndarray:
+    """Time-varying LQR gains ``K_k`` (``(N, k, n)``, rows ``< k0`` zero) that track ``ma.path``.
+
+    The second-order (Laplace) expansion of the action around the minimum-action path, with
+    deviation ``e = x − x̄``: linear dynamics ``e_{k+1} = A_k e_k + B_k δα_k`` (``A = I + Δ ∂(f + Σᾱ)/∂x``,
+    ``B = Δ Σ``), stage cost ``½ eᵀ Q e Δ + ½ ‖δα‖² Δ`` with ``Q = ∇²V/λ + stiffness · I`` on the safe
+    set's coordinates, terminal ``∇²ψ/λ``, solved by the discrete Riccati recursion; ``δα = −K e``.
+    ``stiffness`` (1/(unit² s)) pulls the sampled paths towards the nominal one beyond what the
+    state cost does: the exit penalty's pull, which the expansion cannot see."""
+    N, n, kdim = game.steps, game.n, game.k
+    lam, dt = float(game.lam), float(game.dt)
+    ts = game.t0 + dt * np.arange(k0, N)
+    xs = jnp.asarray(ma.path[:-1], jnp.float32)
+    al = jnp.asarray(ma.alpha[k0:], jnp.float32)
+
+    def step_map(x, t, a):
+        return x + (game.drift(x, t) + game.Sigma_at(x, t) @ a) * dt
+
+    tj = jnp.asarray(ts, jnp.float32)
+    A = np.asarray(jax.vmap(jax.jacfwd(step_map), in_axes=(0, 0, 0))(xs, tj, al), float)
+    B = np.asarray(jax.vmap(lambda x, t: game.Sigma_at(x, t) * dt)(xs, tj), float)
+    HV = np.asarray(jax.vmap(jax.hessian(game.state_cost), in_axes=(0, 0))(xs, tj), float) / lam
+    Hpsi = np.asarray(jax.hessian(game.terminal_cost)(jnp.asarray(ma.path[-1], jnp.float32)), float) / lam
+    W = np.zeros((n, n))
+    for c in sorted(game.safe_set.coords):
+        W[c, c] = float(stiffness)
+    P = Hpsi + W
+    K = np.zeros((N, kdim, n))
+    for j in range(N - k0 - 1, -1, -1):
+        Aj, Bj = A[j], B[j]
+        Qj = (0.5 * (HV[j] + HV[j].T) + W) * dt
+        S = np.eye(kdim) * dt + Bj.T @ P @ Bj
+        Kj = np.linalg.solve(S, Bj.T @ P @ Aj)
+        P = Qj + Aj.T @ P @ (Aj - Bj @ Kj)
+        P = 0.5 * (P + P.T)
+        K[k0 + j] = Kj
+    return K
+
+
+def tracking_proposal(game: Game, x, k0: int = 0, *, stiffness: float = 0.0, defensive: float = 0.0,
+                      fallback: bool = False, ma: MinimumAction | None = None, **kw):
+    """A state-feedback proposal ``α(x, t) = ᾱ_k + K_k (x̄_k − x)``: the minimum-action drift plus LQR
+    tracking of its path (:func:`tracking_gains`), defined for every state and time of the horizon.
+
+    Returns a :class:`saddlepath.importance.Feedback` (``defensive`` as there; ``kw`` go to
+    :func:`minimum_action` unless ``ma`` is given).  The law is global, so one proposal serves every
+    later decision of a closed loop from any state (``simulate(..., importance=proposal)``).
+
+    ``fallback`` is off by default: with a defensive share the mixture estimate is never much worse
+    than the plain estimator on ``ρS`` paths, while replacing a low-ESS decision by the plain
+    estimator on the same budget is: in Experiment 2 (20 runs, 10³ samples, stiffness 100, ρ = 0.1)
+    P_fail was 0.30 with the fallback and 0.0 without.  The ESS is recorded either way."""
+    from .importance import Feedback
+
+    if ma is None:
+        ma = minimum_action(game, x, k0, **kw)
+    K = tracking_gains(game, ma, k0, stiffness)
+    N = game.steps
+    xbar = np.zeros((N + 1, game.n))
+    xbar[k0:] = ma.path
+    xbar[:k0] = ma.path[0]
+    Kj = jnp.asarray(K, jnp.float32)
+    xb = jnp.asarray(xbar[:N], jnp.float32)
+    t0, dt = float(game.t0), float(game.dt)
+
+    def fn(x, t):
+        k = jnp.clip(jnp.round((t - t0) / dt).astype(jnp.int32), 0, N - 1)
+        return Kj[k].astype(x.dtype) @ (xb[k].astype(x.dtype) - x)
+
+    label = (f"tracking(stiffness={float(stiffness):g}, k0={k0}, x0={np.round(np.asarray(x, float), 6).tolist()}, "
+             f"action={ma.action:.4g})")
+    return Feedback(fn, alpha=ma.alpha, start=0, defensive=defensive, fallback=bool(fallback), label=label)
