@@ -153,6 +153,22 @@ def test_minimum_action_bad_input(linear):
         minimum_action(linear, np.zeros(2), widths=(0.0,))
     with pytest.raises(ValueError, match="k0"):
         minimum_action(linear, np.zeros(2), k0=linear.steps)
+    with pytest.raises(ValueError, match="one weight per width"):
+        minimum_action(linear, np.zeros(2), widths=(0.1, 0.05, 0.02, 0.01))
+    ma = minimum_action(linear, np.zeros(2), widths=(0.05,), barriers=(1e4,))
+    assert ma.action == pytest.approx(ma.cost + ma.kl) and ma.barrier >= 0 and ma.settings["widths"] == [0.05]
+    with pytest.raises(ValueError, match="precomputed"):
+        tracking_proposal(linear, np.zeros(2), ma=ma, clearance=0.1)
+    with pytest.raises(ValueError, match="starts at"):
+        tracking_proposal(linear, np.ones(2), ma=ma)
+    with pytest.raises(ValueError, match="k0=0"):
+        tracking_gains(linear, ma, k0=3)
+    with pytest.raises(ValueError, match="stiffness"):
+        tracking_gains(linear, ma, stiffness=-1.0)
+    from saddlepath.importance import WarmStart
+
+    with pytest.raises(ValueError, match="defensive share"):
+        WarmStart(proposal=tracking_proposal(linear, np.zeros(2), ma=ma, defensive=0.1))
 
 
 def test_warm_start_on_a_feedback_proposal(quadratic):

@@ -65,6 +65,8 @@ def test_simulate_importance_options(capsys):
     assert d["importance"] is True and d["runs"] == 2
     with pytest.raises(SystemExit, match="stiffness"):
         main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--tracking", "-1"])
+    with pytest.raises(SystemExit, match="give one"):
+        main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--tracking", "10", "--importance"])
 
 
 def _experiment(out: Path, *extra: str):

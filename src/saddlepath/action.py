@@ -30,7 +30,7 @@ modes sampled.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +39,7 @@ import scipy.optimize
 
 from .game import Game
 
-__all__ = ["MinimumAction", "minimum_action"]
+__all__ = ["MinimumAction", "minimum_action", "tracking_gains", "tracking_proposal"]
 
 
 @dataclass(frozen=True)
@@ -48,11 +48,13 @@ class MinimumAction:
 
     alpha: ``(N, k)`` absolute-indexed noise-channel drift (rows ``< k0`` zero), the layout of
         :class:`saddlepath.importance.OpenLoop` and :class:`~saddlepath.importance.WarmStart`.
-    action: the minimised action ``A`` (nats) at the final width; ``cost`` its cost part
-        ``E[S]/λ`` and ``kl`` the control part ``½Σ‖α‖²Δ``.
+    action: the action ``A = cost + kl`` (nats) of the minimiser at the final width: ``cost`` is
+        ``E[S]/λ`` under the soft survival and ``kl`` the control part ``½Σ‖α‖²Δ``; ``barrier`` is
+        the clearance penalty the optimiser added on top (not part of ``A``).
     survival: the soft survival ``q_N`` of the noise-free path at ``T``.
     path: ``(N − k0 + 1, n)`` noise-free states of the drifted system from ``x``.
     iterations: L-BFGS iterations over all widths; ``success`` whether the last stage converged.
+    k0: the decision's step; ``settings`` the optimiser's inputs.
     """
 
     alpha: np.ndarray
@@ -63,6 +65,9 @@ class MinimumAction:
     path: np.ndarray
     iterations: int
     success: bool
+    k0: int = 0
+    barrier: float = 0.0
+    settings: dict = field(default_factory=dict)  #: the optimiser's inputs (widths, barriers, clearance, …)
 
 
 def _action_fn(game: Game, k0: int, width: float, barrier: float, clearance: float):
@@ -95,7 +100,7 @@ def _action_fn(game: Game, k0: int, width: float, barrier: float, clearance: flo
         a = a_flat.reshape(N - k0, game.k)
         cost, b, qN, _ = rollout(x0, a)
         kl = 0.5 * jnp.sum(a * a) * dt
-        return cost / lam + kl + barrier * b, (cost / lam, kl, qN)
+        return cost / lam + kl + barrier * b, (cost / lam, kl, qN, barrier * b)
 
     return jax.jit(jax.value_and_grad(action, has_aux=True)), jax.jit(rollout)
 
@@ -140,7 +145,14 @@ def minimum_action(game: Game, x, k0: int = 0, *, alpha0=None, widths=(0.05, 0.0
         a = a0.copy()
     x0 = jnp.asarray(x, jnp.float32)
     its, res, aux = 0, None, None
-    stages = list(zip(widths, barriers)) if survive else [(h, 0.0) for h in widths]
+    if survive and len(tuple(barriers)) != len(tuple(widths)):
+        raise ValueError(f"barriers must have one weight per width: {len(tuple(widths))} widths, "
+                         f"{len(tuple(barriers))} barriers")
+    if survive and any(not (np.isfinite(b) and b >= 0) for b in barriers):
+        raise ValueError(f"barriers must be finite and >= 0, got {barriers}")
+    if not (np.isfinite(clearance) and clearance >= 0):
+        raise ValueError(f"clearance must be finite and >= 0, got {clearance}")
+    stages = list(zip(widths, barriers, strict=True)) if survive else [(h, 0.0) for h in widths]
     for h, beta in stages:
         vg, rollout = _action_fn(game, k0, float(h), float(beta), float(clearance))
 
@@ -156,13 +168,17 @@ def minimum_action(game: Game, x, k0: int = 0, *, alpha0=None, widths=(0.05, 0.0
         its += int(res.nit)
         a = res.x.reshape(N - k0, kdim)
         (val, aux), _ = vg(jnp.asarray(a, jnp.float32).ravel(), x0)
-    cost, kl, qN = (float(v) for v in aux)
+    cost, kl, qN, pen = (float(v) for v in aux)
     _, _, _, xs = rollout(x0, jnp.asarray(a, jnp.float32))
     path = np.concatenate([x[None], np.asarray(xs, float)], axis=0)
     full = np.zeros((N, kdim))
     full[k0:] = a
-    return MinimumAction(alpha=full, action=float(val), cost=cost, kl=kl, survival=qN, path=path,
-                         iterations=its, success=bool(res.success))
+    return MinimumAction(alpha=full, action=cost + kl, cost=cost, kl=kl, survival=qN, path=path,
+                         iterations=its, success=bool(res.success), k0=k0, barrier=pen,
+                         settings=dict(widths=[float(h) for h in widths], survive=bool(survive),
+                                       barriers=[float(b) for b in barriers] if survive else [],
+                                       clearance=float(clearance), maxiter=int(maxiter), tol=float(tol),
+                                       alpha0=alpha0 is not None))
 
 
 def tracking_gains(game: Game, ma: MinimumAction, k0: int = 0, stiffness: float = 0.0) -> np.ndarray:
@@ -171,9 +187,14 @@ def tracking_gains(game: Game, ma: MinimumAction, k0: int = 0, stiffness: float 
     The second-order (Laplace) expansion of the action around the minimum-action path, with
     deviation ``e = x − x̄``: linear dynamics ``e_{k+1} = A_k e_k + B_k δα_k`` (``A = I + Δ ∂(f + Σᾱ)/∂x``,
     ``B = Δ Σ``), stage cost ``½ eᵀ Q e Δ + ½ ‖δα‖² Δ`` with ``Q = ∇²V/λ + stiffness · I`` on the safe
-    set's coordinates, terminal ``∇²ψ/λ``, solved by the discrete Riccati recursion; ``δα = −K e``.
+    set's coordinates, terminal ``∇²ψ/λ + stiffness · I`` (the terminal pull weighs as much as one
+    unit of time of the stage pull), solved by the discrete Riccati recursion; ``δα = −K e``.
     ``stiffness`` (1/(unit² s)) pulls the sampled paths towards the nominal one beyond what the
     state cost does: the exit penalty's pull, which the expansion cannot see."""
+    if ma.k0 != int(k0):
+        raise ValueError(f"the minimum-action result was computed at k0={ma.k0}, not at k0={k0}")
+    if not (np.isfinite(stiffness) and stiffness >= 0):
+        raise ValueError(f"stiffness must be finite and >= 0, got {stiffness}")
     N, n, kdim = game.steps, game.n, game.k
     lam, dt = float(game.lam), float(game.dt)
     ts = game.t0 + dt * np.arange(k0, N)
@@ -189,14 +210,18 @@ def tracking_gains(game: Game, ma: MinimumAction, k0: int = 0, stiffness: float 
     HV = np.asarray(jax.vmap(jax.hessian(game.state_cost), in_axes=(0, 0))(xs, tj), float) / lam
     Hpsi = np.asarray(jax.hessian(game.terminal_cost)(jnp.asarray(ma.path[-1], jnp.float32)), float) / lam
     W = np.zeros((n, n))
-    for c in sorted(game.safe_set.coords):
-        W[c, c] = float(stiffness)
+    if stiffness:
+        for c in sorted(game.safe_set.coords):
+            W[c, c] = float(stiffness)
     P = Hpsi + W
     K = np.zeros((N, kdim, n))
     for j in range(N - k0 - 1, -1, -1):
         Aj, Bj = A[j], B[j]
         Qj = (0.5 * (HV[j] + HV[j].T) + W) * dt
         S = np.eye(kdim) * dt + Bj.T @ P @ Bj
+        if not np.all(np.linalg.eigvalsh(0.5 * (S + S.T)) > 0):
+            raise ValueError(f"the LQR expansion is not convex at step {k0 + j} (indefinite curvature of V or ψ "
+                             "along the minimum-action path): add stiffness or use OpenLoop(ma.alpha)")
         Kj = np.linalg.solve(S, Bj.T @ P @ Aj)
         P = Qj + Aj.T @ P @ (Aj - Bj @ Kj)
         P = 0.5 * (P + P.T)
@@ -221,6 +246,10 @@ def tracking_proposal(game: Game, x, k0: int = 0, *, stiffness: float = 0.0, def
 
     if ma is None:
         ma = minimum_action(game, x, k0, **kw)
+    elif kw:
+        raise ValueError(f"options {sorted(kw)} go to minimum_action, but a precomputed ma was given")
+    elif not np.allclose(ma.path[0], np.asarray(x, float)):
+        raise ValueError(f"ma starts at {ma.path[0].tolist()}, not at x={np.asarray(x, float).tolist()}")
     K = tracking_gains(game, ma, k0, stiffness)
     N = game.steps
     xbar = np.zeros((N + 1, game.n))
@@ -234,6 +263,7 @@ def tracking_proposal(game: Game, x, k0: int = 0, *, stiffness: float = 0.0, def
         k = jnp.clip(jnp.round((t - t0) / dt).astype(jnp.int32), 0, N - 1)
         return Kj[k].astype(x.dtype) @ (xb[k].astype(x.dtype) - x)
 
+    # the inputs that define the proposal (not the optimiser's output: resumed experiments compare labels)
     label = (f"tracking(stiffness={float(stiffness):g}, k0={k0}, x0={np.round(np.asarray(x, float), 6).tolist()}, "
-             f"action={ma.action:.4g})")
+             f"minimum_action={ma.settings})")
     return Feedback(fn, alpha=ma.alpha, start=0, defensive=defensive, fallback=bool(fallback), label=label)

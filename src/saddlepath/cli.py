@@ -49,6 +49,8 @@ def _importance(args, game=None, x=None):
 
     d = DEFAULT_DEFENSIVE if args.defensive is None else args.defensive
     if args.tracking is not None:
+        if args.importance:
+            raise SystemExit("--tracking and --importance are two different proposals: give one")
         if args.warmup:
             raise SystemExit("--warmup applies to --importance (warm starts), not to --tracking")
         if not (args.tracking >= 0):

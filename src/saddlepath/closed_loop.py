@@ -181,8 +181,9 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings; or one fixed
         :class:`~saddlepath.importance.Proposal` used at every decision of every run (a
         state-feedback law defined everywhere, e.g. :func:`saddlepath.action.tracking_proposal`;
-        a decision whose ESS falls below the proposal's ``min_ess`` is recomputed with the plain
-        estimator and counted in ``extra["fallbacks"]``).
+        if the proposal's ``fallback`` is set, a decision whose ESS falls below its ``min_ess`` is
+        recomputed with the plain estimator and counted in ``extra["fallbacks"]``;
+        ``tracking_proposal`` leaves ``fallback`` off by default).
     progress: show a progress bar over runs and steps.
     on_batch: called with each finished batch's :class:`Rollouts` (for
         incremental saving).

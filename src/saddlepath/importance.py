@@ -600,6 +600,9 @@ class WarmStart:
         self.warmup_samples = None if warmup_samples is None else int(warmup_samples)
         if proposal is not None and not isinstance(proposal, Proposal):
             raise TypeError(f"proposal must be a saddlepath.importance.Proposal, got {type(proposal).__name__}")
+        if proposal is not None and float(proposal.defensive) != self.defensive:
+            raise ValueError(f"the proposal's defensive share ({proposal.defensive:g}) differs from the warm "
+                             f"start's ({self.defensive:g}): pass WarmStart(defensive={proposal.defensive:g}, ...)")
         self.proposal = proposal
         self.feedback = None if proposal is None else proposal.feedback
 
