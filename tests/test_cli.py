@@ -157,3 +157,20 @@ def test_rv_sweep_has_pde_reference(tmp_path):
     p, err = r["pde_failure_probability"][0], r["pde_error"][0]
     assert 0 < p < 1 and 0 <= err < 0.05
     assert r["series"]["rv=2"]["runs"] == 2 and (out / "pe_rv_sweep.png").exists()
+
+
+def test_is_exp2_smoke(tmp_path):
+    """The importance-sampling experiment on reduced settings: every series, the tracking proposal, figures."""
+    out = tmp_path / "isx"
+    args = ["experiment", "is-exp2", "--out", str(out), "--runs", "2", "--batch", "2", "--no-progress",
+            "--set", "T=0.3", "--set", "is_samples=64", "--set", "plain_samples=64", "--set", "tracking_samples=64",
+            "--set", "warmup=0", "--set", "reference=none"]
+    assert main(args) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["series"]) == {"plain S=64", "importance S=64", "tracking S=64"}
+    assert res["tracking"]["proposal"] == "Feedback" and res["tracking"]["fallback"] is False
+    assert res["tracking"]["action"] == pytest.approx(res["tracking"]["action_cost"] + res["tracking"]["action_kl"])
+    for name in ("ess_along_runs.png", "pfail.png", "trajectories.png"):
+        assert (out / name).stat().st_size > 1000
+    # resuming with the same settings is accepted (the proposal's label holds its inputs only)
+    assert main(args + ["--resume"]) == 0

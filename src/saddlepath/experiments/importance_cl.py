@@ -22,7 +22,9 @@ Series (γ² = 3, η = 1, agent u*, adversary v*, seed as given):
 
 ``results.json`` holds every series' P_fail with its 95 % Wilson interval, wall
 seconds per run and the ESS along the runs; ``ess_along_runs.png`` plots the
-median ESS per decision as a share of the samples, ``pfail.png`` the P_fail.
+median ESS per decision as a share of the samples, ``pfail.png`` the P_fail and
+``trajectories.png`` the runs of the plain 10⁴ and the tracking series (with the
+minimum-action path).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .. import plotting
 from ..action import minimum_action, tracking_proposal
 from ..closed_loop import DEFAULT_DEFENSIVE, Rollouts
 from ..importance import WarmStart
@@ -146,6 +149,17 @@ def is_exp2(s: Settings) -> dict:
     ax.set_ylabel("$P_{fail}$ (95% Wilson)")
     ax.set_title("Experiment 2, aware agent: failure probability", fontsize=9)
     figs.append(_save(fig, s, "pfail.png"))
+    # trajectories: the plain 10⁴ agent beside the tracked agents, with the minimum-action path
+    shown = [n for n in series if n.startswith(("plain S=10000", "tracking"))]
+    if shown:
+        fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 4.4), squeeze=False)
+        for ax, name in zip(axes[0], shown):
+            ro = series[name]
+            plotting.plot_unicycle_runs(ax, ro, title=name)
+            if tracking is not None and name.startswith("tracking"):
+                ax.plot(ma.path[:, 0], ma.path[:, 1], "k--", lw=1.0, label="minimum-action path")
+                ax.legend(fontsize=7, loc="lower right")
+        figs.append(_save(fig, s, "trajectories.png"))
     res["figures"] = figs
     res["provenance"] = provenance(s)
     write_results(s.out, res)
