@@ -419,11 +419,11 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
             full = fixed(x_j, k, ids_j, alive_j, key_est, fixed_alpha)
             bad = np.asarray(alive_j) & ~(np.asarray(full[ess_key]) >= min_ess)
             if bad.any() and importance.fallback:  # degenerate proposal: the plain estimator for those runs
+                from .importance import merge_runs
+
                 pres = est(x_j, k, ids_j, jnp.asarray(bad), key_est)
                 fallbacks += bad
-                b = jnp.asarray(bad)
-                full = {key: jnp.where(b.reshape((-1,) + (1,) * (full[key].ndim - 1)), pres[key], full[key])
-                        for key in _RES_KEYS if key in full}
+                full = merge_runs(bad, pres, {key: full[key] for key in _RES_KEYS if key in full})
             res = {key: full[key] for key in _RES_KEYS if key in full}
         else:
             full = est(x_j, k, ids_j, alive_j, key_est)

@@ -498,6 +498,14 @@ def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: i
     return {k: np.asarray(v) for k, v in out.items()}
 
 
+def merge_runs(mask, replacement: dict, res: dict) -> dict:
+    """Per-run merge of two estimator outputs: runs where ``mask (R,)`` is set take ``replacement``'s
+    values (the keys it has), the others keep ``res``'s (a fallback to the plain estimator)."""
+    mask = np.asarray(mask, bool)
+    return {k: np.where(mask.reshape((-1,) + (1,) * (np.ndim(v) - 1)), replacement[k], v) if k in replacement else v
+            for k, v in res.items()}
+
+
 # ============================================================== warm start
 @dataclass
 class WarmState:
@@ -744,14 +752,13 @@ class WarmStart:
             # their sequences restart from the proposal's below
             plain = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware)
             pres = jax.device_get(plain(x, k0, run_ids, jnp.asarray(bad), key))
-            res = {kk: np.where(bad.reshape((-1,) + (1,) * (np.ndim(v) - 1)), pres[kk], v) if kk in pres else v
-                   for kk, v in res.items()}
+            res = merge_runs(bad, pres, res)
         elif bad.any():
             # the zero proposal is the plain estimator (same paths, same numbers): one compiled kernel
             a_used = state.alpha.copy()
             a_used[bad] = 0.0  # ... and those runs' sequences restart from the plain paths
             pres = jax.device_get(est(x, k0, run_ids, jnp.asarray(bad), key, jnp.asarray(a_used, est.zero_alpha.dtype)))
-            res = {kk: np.where(bad.reshape((-1,) + (1,) * (np.ndim(v) - 1)), pres[kk], v) for kk, v in res.items()}
+            res = merge_runs(bad, pres, res)
         res = dict(res)
         res["fallback"] = bad
         state = self.update(state, x, k0, run_ids, active, key, res=res, alpha=a_used)
