@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import saddlepath as sp
-from saddlepath.estimator import Estimator
+from saddlepath.estimator import Estimator, pack_inputs
 from saddlepath.rollout import EngineOptions, compiler_options
 from saddlepath.sets import Ball, Box, HalfSpace
 
@@ -24,9 +24,8 @@ pytestmark = pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU 
 
 def compiled_text(game, samples=10_000):
     est = Estimator(game, 1, samples, EngineOptions())
-    args = (jnp.zeros((1, game.n), jnp.float32), jnp.int32(0), jnp.zeros(1, jnp.uint32), jnp.ones(1, bool),
-            jnp.uint32(1), est.zero_alpha)
-    return est._run.lower(*args).compile().as_text()
+    packed = pack_inputs(np.zeros((1, game.n)), 0, np.zeros(1), np.ones(1, bool), 1, np.float32)
+    return est._run.lower(packed, est.zero_alpha).compile().as_text()
 
 
 def _games():
@@ -75,3 +74,42 @@ def test_cpu_vector_width_option():
     assert compiler_options(EngineOptions(cpu_vector_width=None)) is None
     with pytest.raises(ValueError, match="cpu_vector_width"):
         compiler_options(EngineOptions(cpu_vector_width=300))
+
+
+@pytest.mark.skipif(len(jax.devices()) < 2, reason="needs two host devices")
+def test_sharded_estimator_meets_the_other_devices_once():
+    # the per-path results travel in one all-gather and every device reduces them itself
+    # (the reductions over the sharded path axis were five dependent all-reduces, ~2.5 ms)
+    text = compiled_text(sp.examples.unicycle(T=0.5))
+    assert text.count(" all-gather(") == 1
+    assert text.count(" all-reduce(") == 0 and text.count(" all-to-all(") == 0
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_packed_inputs_round_trip(dtype):
+    from saddlepath.estimator import unpack_inputs
+
+    x = np.array([[0.1, -2.5e-8, 3.0], [np.pi, 1e30, -0.0]], dtype)
+    packed = pack_inputs(x, 7, np.array([5, 2**32 - 1]), np.array([True, False]), 0xDEADBEEF, dtype)
+    assert packed.dtype == np.uint32
+    jdt = jnp.float64 if dtype == np.float64 else jnp.float32
+    with jax.enable_x64(dtype == np.float64):
+        out = jax.jit(lambda p: unpack_inputs(p, 2, 3, 2 if dtype == np.float64 else 1, jdt))(packed)
+        xs, k0, ids, active, key = (np.asarray(v) for v in out)
+    np.testing.assert_array_equal(xs, x)
+    assert xs.dtype == dtype and int(k0) == 7 and int(key) == 0xDEADBEEF
+    np.testing.assert_array_equal(ids, [5, 2**32 - 1])
+    np.testing.assert_array_equal(active, [True, False])
+
+
+def test_float64_engine_agrees_with_float32():
+    # the same streams in double precision (inputs packed as two words per coordinate)
+    g = sp.examples.pursuit_evasion(T=0.5)
+    a = sp.solve(g, [0.3, 0.3], samples=2000, seed=3)
+    was = jax.config.jax_enable_x64
+    try:
+        b = sp.solve(g, [0.3, 0.3], samples=2000, seed=3, dtype="float64")  # switches x64 on
+    finally:
+        jax.config.update("jax_enable_x64", was)
+    assert abs(a.xi - b.xi) < 4.0 * a.xi_stderr
+    assert np.all(np.abs(a.u - b.u) < 4.0 * a.u_stderr)

@@ -366,18 +366,28 @@ def test_unicycle_matches_authors_scalar_formulas(unicycle_game, gamma2):
     np.testing.assert_allclose(sol.v, v_ref, rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(sol.v, -sol.u / gamma2, rtol=1e-5, atol=1e-7)
     assert sol.lam == pytest.approx(sigma ** 2 / (1 - 1 / gamma2), rel=1e-9)
-    # the weights say how many paths carry the estimate (gamma^2 = 7 at 4000 samples: ESS ~ 10, too few
-    # for any claim about the sign of u; gamma^2 = 2: ESS ~ 150 and u_x ~ 0.9 +- 0.1)
     assert sol.degenerate == (sol.ess < DEGENERATE_ESS)
-    if gamma2 == 2.0:
-        assert sol.ess > 50
-        # heading 0 points at the target: the agent speeds up, the adversary brakes
-        assert sol.u[0] > K * sol.u_stderr[0]
-        assert sol.v[0] < -K * sol.v_stderr[0]
     # SPEC §5: almost every uncontrolled path exits; S/lambda is far beyond exp's range
     assert sol.exit_fraction > 0.95
     assert sol.log_xi < -30 and np.isfinite(sol.log_xi)
     assert 1 <= sol.ess <= N_UNI
+
+
+def test_unicycle_agent_speeds_up_towards_the_target(unicycle_game):
+    """Heading 0 points at the target: the agent speeds up (u_x > 0), the adversary brakes.
+
+    The weights are heavy-tailed here (at 4000 samples one seed's ESS ranges from about 5 to
+    300, and an estimate carried by 5 paths can take either sign), so neither one estimate's
+    delta-method standard error nor the mean of a few is a guide.  The claim is a sign test
+    over 12 independent estimates: at least 10 positive has probability 1.9 % if u_x had
+    median 0."""
+    g = unicycle_game(2.0)
+    sols = [sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=seed) for seed in range(100, 112)]
+    u = np.array([s.u[0] for s in sols])
+    v = np.array([s.v[0] for s in sols])
+    assert np.sum(u > 0) >= 10
+    np.testing.assert_array_equal(np.sign(v), -np.sign(u))  # v = -u / gamma^2 exactly
+    assert np.median([s.ess for s in sols]) > 50  # typically 50-300 paths carry the estimate
 
 
 def test_unicycle_bridge_is_trivial(unicycle_game):

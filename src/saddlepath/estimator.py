@@ -27,7 +27,7 @@ import numpy as np
 
 from . import random as sprandom
 from .game import Game
-from .rollout import EngineOptions, batch_limit, build_rollout, compiler_options, device_count, dtype_of, padded_paths
+from .rollout import EngineOptions, batch_limit, build_rollout, compiler_options, device_count, dtype_of, padded_paths, placement
 
 __all__ = ["Solution", "solve", "Estimator", "get_estimator", "batch_paths", "DEGENERATE_ESS", "trace_count",
            "mixture_log_lr", "mixture_coef", "defensive_count"]
@@ -186,6 +186,7 @@ class Estimator:
         self.lam = game.lam
         self.lam_unaware = game.without_adversary().lam if unaware else None
         dt_ = dtype_of(opts.dtype)
+        self._placement = placement(opts)
         # runs per compiled call: a big batch runs as a sequence of sub-batches of whole runs
         # (see EngineOptions.batch_limit); each sub-batch's numbers depend only on run ids
         limit = batch_limit(opts)
@@ -219,21 +220,30 @@ class Estimator:
             Aun = jnp.asarray(Ru_inv, x.dtype) @ Gu.T @ jnp.linalg.pinv(Mu) @ Sg / sqrt_dt
             return Au, Av, Aun
 
-        def run(x, k0, run_ids, active, key, alpha):
+        gather = self._placement if device_count(opts) > 1 else None
+        wpx = 2 if dt_ == jnp.float64 else 1  # uint32 words per state coordinate in the packed input
+        self._np_dtype = np.dtype(dt_)
+
+        def run(packed, alpha):
             _TRACES["count"] += 1
-            x = x.astype(dt_)
+            x, k0, run_ids, active, key = unpack_inputs(packed, runs, game.n, wpx, dt_)
             xs, ids, valid, group = batch_paths(x, run_ids, active, samples, P_pad)
             coef = mixture_coef(samples, n_plain, runs, P_pad, dt_) if proposal else None
             o = rollout(xs, valid, ids, k0, key, alpha, group, coef)
-            sl = slice(0, P)
-            cost = o.cost[sl].reshape(runs, samples)
-            exited = o.exited[sl].reshape(runs, samples)
-            lr = mixture_log_lr(o.log_lr[sl], samples, n_plain).reshape(runs, samples)
-            finite = o.finite[sl].reshape(runs, samples)
-            valid_rs = valid[sl].reshape(runs, samples)
-            t = jnp.asarray(t0, dt_) + jnp.asarray(k0, dt_) * jnp.asarray(dt, dt_)
             # first-step noise in units of the *uncontrolled* increment dw/√Δ
-            eps0 = sprandom.normals(key, ids[sl], k0, k, dt_).reshape(runs, samples, k)
+            eps0 = sprandom.normals(key, ids, k0, k, dt_, axis=0)  # (k, P_pad)
+            per_path = [o.cost, o.log_lr, o.exited.astype(dt_), o.finite.astype(dt_), valid.astype(dt_), *eps0]
+            if gather is not None:
+                # the per-path results reach every device in one all-gather (packed in one array)
+                # and each device reduces them itself: reductions over the sharded path axis were
+                # five dependent all-reduces, about 2.5 ms of a 14 ms unicycle decision
+                per_path = jax.lax.with_sharding_constraint(jnp.stack(per_path), gather)
+            sl = slice(0, P)
+            cost, lr, exited, finite, valid_rs = (per_path[i][sl].reshape(runs, samples) for i in range(5))
+            exited, finite, valid_rs = exited > 0.5, finite > 0.5, valid_rs > 0.5
+            lr = mixture_log_lr(lr.reshape(-1), samples, n_plain).reshape(runs, samples)
+            eps0 = jnp.stack([per_path[5 + j][sl] for j in range(k)], axis=-1).reshape(runs, samples, k)
+            t = jnp.asarray(t0, dt_) + jnp.asarray(k0, dt_) * jnp.asarray(dt, dt_)
             if proposal:
                 a0 = alpha[:, jnp.minimum(k0, game.steps - 1)].astype(dt_)
                 if feedback is not None:
@@ -264,29 +274,58 @@ class Estimator:
                 res.update(u_unaware=uu, u_unaware_se=uu_se, ess_unaware=essu)
             return res
 
-        self._run = jax.jit(run, compiler_options=compiler_options(opts))
-        self.zero_alpha = (jnp.zeros((runs_all, game.steps, game.k), dt_) if proposal
-                           else jnp.zeros((1, 1, game.k), dt_))
+        # all per-call inputs travel as one packed uint32 vector, placed (replicated over the
+        # devices) by the jit itself: separate numpy arguments of a multi-device executable each
+        # take JAX's Python fallback, measured 1.7–3 ms of a 17 ms unicycle decision before the
+        # loops start; one packed argument costs about 0.3 ms
+        self._run = jax.jit(run, in_shardings=self._placement, compiler_options=compiler_options(opts))
+        self.zero_alpha = jax.device_put(jnp.zeros((runs_all, game.steps, game.k), dt_) if proposal
+                                         else jnp.zeros((1, 1, game.k), dt_), self._placement)
+
+    def _call(self, x, k0, run_ids, active, key, alpha):
+        packed = pack_inputs(x, k0, run_ids, active, key, self._np_dtype)
+        if getattr(alpha, "sharding", None) != self._placement:
+            alpha = jax.device_put(alpha, self._placement)
+        return self._run(packed, alpha)
 
     def __call__(self, x, k0, run_ids, active, key, alpha=None):
         alpha = self.zero_alpha if alpha is None else alpha
-        k0, key = jnp.int32(k0), jnp.uint32(key)
         R, sub = self.runs, self.runs_per_call
         if sub >= R:
-            return self._run(x, k0, run_ids, active, key, alpha)
-        x, run_ids, active, alpha = (jnp.asarray(v) for v in (x, run_ids, active, alpha))
+            return self._call(x, k0, run_ids, active, key, alpha)
+        x, run_ids, active = np.asarray(x), np.asarray(run_ids), np.asarray(active)
         parts = []
         for i in range(0, R, sub):
             j = min(i + sub, R)
             pick = np.minimum(np.arange(i, i + sub), j - 1)  # the last sub-batch repeats its last run…
-            act = active[pick] & jnp.asarray(np.arange(i, i + sub) < j)  # …inactive
-            out = self._run(x[pick], k0, run_ids[pick], act, key, alpha[pick] if self.proposal else alpha)
+            act = active[pick] & (np.arange(i, i + sub) < j)  # …inactive
+            out = self._call(x[pick], k0, run_ids[pick], act, key, jnp.asarray(alpha)[pick] if self.proposal else alpha)
             # one sub-batch at a time: each is sharded over the host devices, which meet in an
             # all-reduce; several in flight at once can take every thread of the CPU client's
             # pool with one device's half each and wait for each other forever (seen: a
             # deadlock on the second decision of a 50-run batch)
             parts.append(jax.block_until_ready(out))
         return {name: jnp.concatenate([p[name] for p in parts])[:R] for name in parts[0]}
+
+
+def pack_inputs(x, k0, run_ids, active, key, dtype) -> np.ndarray:
+    """One uint32 vector holding an estimator call's inputs: the states ``x`` (R, n) as
+    ``dtype`` bits, ``run_ids`` (R,), ``active`` (R,), then ``k0`` and ``key``."""
+    xw = np.ascontiguousarray(np.asarray(x, dtype)).reshape(-1).view(np.uint32)
+    return np.concatenate([xw, np.asarray(run_ids, np.uint32).reshape(-1),
+                           np.asarray(active, bool).reshape(-1).astype(np.uint32),
+                           np.array([int(k0) & 0xFFFFFFFF, int(key) & 0xFFFFFFFF], np.uint32)])
+
+
+def unpack_inputs(packed, runs: int, n: int, wpx: int, dtype):
+    """Inverse of :func:`pack_inputs` inside the compiled call (``wpx`` words per coordinate)."""
+    nx = runs * n * wpx
+    xw = packed[:nx].reshape(runs, n, wpx) if wpx > 1 else packed[:nx].reshape(runs, n)
+    x = jax.lax.bitcast_convert_type(xw, dtype)
+    run_ids = packed[nx:nx + runs]
+    active = packed[nx + runs:nx + 2 * runs] != 0
+    k0 = packed[nx + 2 * runs].astype(jnp.int32)
+    return x, k0, run_ids, active, packed[nx + 2 * runs + 1]
 
 
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

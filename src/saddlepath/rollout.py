@@ -33,13 +33,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import random as sprandom
 from .game import Game
 
 __all__ = ["EngineOptions", "RolloutOutput", "batch_limit", "build_rollout", "bridge_crossing_probability",
-           "compiler_options", "device_count", "dtype_of", "padded_paths"]
+           "compiler_options", "device_count", "dtype_of", "padded_paths", "placement"]
 
 
 @dataclass(frozen=True)
@@ -113,6 +113,14 @@ def device_count(opts: EngineOptions) -> int:
     return n if opts.devices is None else max(1, min(n, int(opts.devices)))
 
 
+def placement(opts: EngineOptions) -> jax.sharding.Sharding:
+    """Where an estimator's inputs live: replicated over the engine's devices (one device: that one)."""
+    devs = jax.devices()[:device_count(opts)]
+    if len(devs) == 1:
+        return jax.sharding.SingleDeviceSharding(devs[0])
+    return NamedSharding(Mesh(np.asarray(devs), ("paths",)), PartitionSpec())
+
+
 def bridge_crossing_probability(d0, d1, grad0, SigT, dt: float):
     """Probability that a Brownian bridge between two safe points crosses the boundary.
 
@@ -134,13 +142,14 @@ def _crossing(d0, d1, sd, dt: float):
 def _soa(fn: Callable, n: int) -> Callable:
     """Vectorize ``fn(x, t) -> (n,)`` over states stored as columns of ``(n, P)``.
 
-    Each output coordinate is vmapped on its own and stacked on axis 0, so XLA
-    builds the result in structure-of-arrays layout (vmapping the whole vector
-    output makes it row-major and the update loop strided); the simplifier
-    removes the duplicated work."""
+    ``vmap`` with the batch on the last axis of both the states and the result, so XLA
+    lays the result out as structure of arrays (one contiguous row per coordinate).
+    Measured on the unicycle (one device, every path run to the end): 73 → 68 ms per
+    decision against the former per-coordinate vmaps stacked on axis 0, which XLA merged
+    into one row-major (P, n) result and transposed inside the update and the exit check."""
 
     def out(x, t):
-        return jnp.stack([jax.vmap(lambda z, i=i: fn(z, t)[i], in_axes=1)(x) for i in range(n)])
+        return jax.vmap(fn, in_axes=(1, None), out_axes=1)(x, t)
 
     return out
 
@@ -261,14 +270,17 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     def one_step(k, s, key, alpha):
         t = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
         xk, live = s["x"], s["alive"] & (k < N)
-        eps = sprandom.normals(key, s["ids"], k, kdim, dt_, axis=0)  # (k, P)
-        eps = lax.optimization_barrier(eps)  # materialize once: keeps XLA from recomputing it per consumer
+        # materialized once (the barrier keeps XLA from recomputing them in every consumer), row by
+        # row: a stacked (k, P) result is one concatenate fusion, which evaluates each row's
+        # generator separately per output element and vectorizes worse
+        eps = jnp.stack(lax.optimization_barrier(sprandom.normal_rows(key, s["ids"], k, kdim, dt_)))  # (k, P)
         if Sig_c is not None:
             noise_dir = _const_matvec(Sig_c, eps, dt_)
         else:
             SgB = Sig_v(xk, t)
             noise_dir = _matvec_soa(SgB, eps)
-        xn = xk + f_v(xk, t) * dt + noise_dir * sqrt_dt
+        # (casts: a no-op unless JAX's x64 mode promotes float32 dynamics or sets to float64)
+        xn = (xk + f_v(xk, t) * dt + noise_dir * sqrt_dt).astype(dt_)
         lr = s["lr"]
         if proposal:
             a = alpha[s["group"], jnp.minimum(k, N - 1)].astype(dt_).T  # (k, P)
@@ -284,6 +296,8 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
         xn = lax.optimization_barrier(xn)
         m1, g1 = sdf_v(xn)
+        m1 = m1.astype(dt_)
+        g1 = None if g1 is None else g1.astype(dt_)
         out_ = ~(m1 > 0)
         if use_bridge:
             p = _bridge_soa(s["m"], m1, s["g"], Sig_c, None if Sig_c is not None else SgB, dt, dt_)
@@ -304,13 +318,15 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         seg = lambda v: jax.ops.segment_sum(v, s["group"], num_segments=G)  # noqa: E731
         kk = jnp.minimum(k, N - 1)
         num = jnp.stack([seg(wl * eps[j]) for j in range(kdim)], axis=-1)  # (G, k)
-        return dict(num=lax.dynamic_update_slice(acc["num"], num[:, None, :], (0, kk, 0)),
-                    den=lax.dynamic_update_slice(acc["den"], seg(wl)[:, None], (0, kk)),
-                    dc=lax.dynamic_update_slice(acc["dc"], seg(wl * s["coef"])[:, None], (0, kk)))
+        z = jnp.int32(0)
+        return dict(num=lax.dynamic_update_slice(acc["num"], num[:, None, :].astype(dt_), (z, kk, z)),
+                    den=lax.dynamic_update_slice(acc["den"], seg(wl)[:, None].astype(dt_), (z, kk)),
+                    dc=lax.dynamic_update_slice(acc["dc"], seg(wl * s["coef"])[:, None].astype(dt_), (z, kk)))
 
     def local(x, alive, ids, k0, key, alpha, group, coef, weight):
         x = x.astype(dt_).T  # (n, P)
         m0, g0 = sdf_v(x)
+        m0, g0 = m0.astype(dt_), None if g0 is None else g0.astype(dt_)
         alive = alive & (m0 > 0)
         P_ = x.shape[1]
         state = dict(x=x, alive=alive, srun=jnp.zeros(P_, dt_), lr=jnp.zeros(P_, dt_),

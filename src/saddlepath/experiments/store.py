@@ -13,6 +13,7 @@ import json
 import os
 from pathlib import Path
 
+from .. import random as sprandom
 from ..closed_loop import Rollouts, simulate
 from ..game import Game
 
@@ -84,7 +85,8 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
     warm = warm_start_of(importance)
     meta = dict(game=game.describe(), x0=[float(v) for v in x0], samples=int(samples), seed=int(seed),
                 agent=as_policy(agent, "agent").name, adversary=as_policy(adversary, "adversary").name,
-                bridge=bool(bridge), importance=False if warm is None else warm.describe())
+                bridge=bool(bridge), importance=False if warm is None else warm.describe(),
+                generator=sprandom.GENERATOR)
     done = store.done(series)
     if report_only:
         if not any(r < runs for r in done):
