@@ -113,3 +113,12 @@ def test_float64_engine_agrees_with_float32():
         jax.config.update("jax_enable_x64", was)
     assert abs(a.xi - b.xi) < 4.0 * a.xi_stderr
     assert np.all(np.abs(a.u - b.u) < 4.0 * a.u_stderr)
+
+
+def test_estimator_call_rejects_wrong_shapes():
+    # the packed input's layout is fixed when the estimator is built: a wrong shape is an error
+    est = Estimator(sp.examples.pursuit_evasion(T=0.5), 2, 100, EngineOptions())
+    with pytest.raises(ValueError, match="needs x"):
+        est(np.zeros((2, 3)), 0, np.zeros(2), np.ones(2, bool), 1)
+    with pytest.raises(ValueError, match="run_ids"):
+        est(np.zeros((2, 2)), 0, np.zeros(3), np.ones(2, bool), 1)

@@ -283,6 +283,12 @@ class Estimator:
                                          else jnp.zeros((1, 1, game.k), dt_), self._placement)
 
     def _call(self, x, k0, run_ids, active, key, alpha):
+        R, n = self.runs_per_call, self.game.n
+        shapes = dict(x=np.shape(x), run_ids=np.shape(run_ids), active=np.shape(active))
+        if shapes != dict(x=(R, n), run_ids=(R,), active=(R,)):
+            # the packed input's layout is fixed at compile time: a wrong shape would be misread
+            raise ValueError(f"estimator call for {R} run(s) of a {n}-dimensional game needs x {(R, n)}, "
+                             f"run_ids {(R,)} and active {(R,)}; got {shapes}")
         packed = pack_inputs(x, k0, run_ids, active, key, self._np_dtype)
         if getattr(alpha, "sharding", None) != self._placement:
             alpha = jax.device_put(alpha, self._placement)
@@ -301,7 +307,7 @@ class Estimator:
             act = active[pick] & (np.arange(i, i + sub) < j)  # …inactive
             out = self._call(x[pick], k0, run_ids[pick], act, key, jnp.asarray(alpha)[pick] if self.proposal else alpha)
             # one sub-batch at a time: each is sharded over the host devices, which meet in an
-            # all-reduce; several in flight at once can take every thread of the CPU client's
+            # all-gather; several in flight at once can take every thread of the CPU client's
             # pool with one device's half each and wait for each other forever (seen: a
             # deadlock on the second decision of a 50-run batch)
             parts.append(jax.block_until_ready(out))
