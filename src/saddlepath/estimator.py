@@ -221,8 +221,8 @@ class Estimator:
             return Au, Av, Aun
 
         gather = self._placement if device_count(opts) > 1 else None
-        wpx = 2 if dt_ == jnp.float64 else 1  # uint32 words per state coordinate in the packed input
         self._np_dtype = np.dtype(dt_)
+        wpx = self._np_dtype.itemsize // 4  # uint32 words per state coordinate in the packed input
 
         def run(packed, alpha):
             _TRACES["count"] += 1
@@ -231,7 +231,7 @@ class Estimator:
             coef = mixture_coef(samples, n_plain, runs, P_pad, dt_) if proposal else None
             o = rollout(xs, valid, ids, k0, key, alpha, group, coef)
             # first-step noise in units of the *uncontrolled* increment dw/√Δ
-            eps0 = sprandom.normals(key, ids, k0, k, dt_, axis=0)  # (k, P_pad)
+            eps0 = sprandom.normal_rows(key, ids, k0, k, dt_)  # k rows of (P_pad,)
             per_path = [o.cost, o.log_lr, o.exited.astype(dt_), o.finite.astype(dt_), valid.astype(dt_), *eps0]
             if gather is not None:
                 # the per-path results reach every device in one all-gather (packed in one array)

@@ -139,21 +139,6 @@ def _crossing(d0, d1, sd, dt: float):
     return jnp.where(sd > 0, jnp.exp(expo), 0.0)
 
 
-def _soa(fn: Callable, n: int) -> Callable:
-    """Vectorize ``fn(x, t) -> (n,)`` over states stored as columns of ``(n, P)``.
-
-    ``vmap`` with the batch on the last axis of both the states and the result, so XLA
-    lays the result out as structure of arrays (one contiguous row per coordinate).
-    Measured on the unicycle (one device, every path run to the end): 73 → 68 ms per
-    decision against the former per-coordinate vmaps stacked on axis 0, which XLA merged
-    into one row-major (P, n) result and transposed inside the update and the exit check."""
-
-    def out(x, t):
-        return jax.vmap(fn, in_axes=(1, None), out_axes=1)(x, t)
-
-    return out
-
-
 def _const_matvec(A: np.ndarray, v, dtype):
     """``A @ v`` for a small constant matrix and ``v`` of shape (k, P), as fused
     multiply-adds that skip zero entries (a tiny matmul would be a library call)."""
@@ -252,18 +237,28 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         raise ValueError("accumulate needs proposal=True (the sums are per proposal group)")
 
     # Structure-of-arrays layout inside the loop: states are (n, P), so every
-    # coordinate is a contiguous vector and XLA's fused loops vectorize.
-    f_v = _soa(game.drift, game.n)
+    # coordinate is a contiguous vector and XLA's fused loops vectorize.  The drift is
+    # vmapped with the batch on the last axis of its result too (one contiguous row per
+    # coordinate): 73 → 68 ms per unicycle decision (one device, every path to the end)
+    # against per-coordinate vmaps stacked on axis 0, which XLA merged into one row-major
+    # (P, n) result and transposed inside the update and the exit check.
+    f_v = jax.vmap(game.drift, in_axes=(1, None), out_axes=1)
     V_v = jax.vmap(game.state_cost, in_axes=(1, None))
     psi_v = jax.vmap(game.terminal_cost, in_axes=1)
     Sig_v = jax.vmap(game.Sigma_at, in_axes=(1, None), out_axes=2)  # (n, k, P)
     if use_bridge:
-        sdf_v = jax.vmap(jax.value_and_grad(sdf), in_axes=1, out_axes=(0, 1))
+        sdf_vg = jax.vmap(jax.value_and_grad(sdf), in_axes=1, out_axes=(0, 1))
     else:
         margin = game.safe_set.margin
 
-        def sdf_v(x):
+        def sdf_vg(x):
             return jax.vmap(margin, in_axes=1)(x), None
+
+    def sdf_v(x):
+        """Margin (and gradient with the bridge) in the engine's dtype: JAX's x64 mode would
+        otherwise promote a float32 state against a set's float constants."""
+        m, g = sdf_vg(x)
+        return m.astype(dt_), None if g is None else g.astype(dt_)
     fb_v = jax.vmap(feedback, in_axes=(1, None), out_axes=1) if feedback is not None else None
     unroll = max(1, int(opts.unroll))
 
@@ -296,8 +291,6 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         srun = s["srun"] + jnp.where(live, V_v(xk, t) * dt, 0.0)
         xn = lax.optimization_barrier(xn)
         m1, g1 = sdf_v(xn)
-        m1 = m1.astype(dt_)
-        g1 = None if g1 is None else g1.astype(dt_)
         out_ = ~(m1 > 0)
         if use_bridge:
             p = _bridge_soa(s["m"], m1, s["g"], Sig_c, None if Sig_c is not None else SgB, dt, dt_)
@@ -319,14 +312,13 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         kk = jnp.minimum(k, N - 1)
         num = jnp.stack([seg(wl * eps[j]) for j in range(kdim)], axis=-1)  # (G, k)
         z = jnp.int32(0)
-        return dict(num=lax.dynamic_update_slice(acc["num"], num[:, None, :].astype(dt_), (z, kk, z)),
-                    den=lax.dynamic_update_slice(acc["den"], seg(wl)[:, None].astype(dt_), (z, kk)),
-                    dc=lax.dynamic_update_slice(acc["dc"], seg(wl * s["coef"])[:, None].astype(dt_), (z, kk)))
+        return dict(num=lax.dynamic_update_slice(acc["num"], num[:, None, :], (z, kk, z)),
+                    den=lax.dynamic_update_slice(acc["den"], seg(wl)[:, None], (z, kk)),
+                    dc=lax.dynamic_update_slice(acc["dc"], seg(wl * s["coef"])[:, None], (z, kk)))
 
     def local(x, alive, ids, k0, key, alpha, group, coef, weight):
         x = x.astype(dt_).T  # (n, P)
         m0, g0 = sdf_v(x)
-        m0, g0 = m0.astype(dt_), None if g0 is None else g0.astype(dt_)
         alive = alive & (m0 > 0)
         P_ = x.shape[1]
         state = dict(x=x, alive=alive, srun=jnp.zeros(P_, dt_), lr=jnp.zeros(P_, dt_),
