@@ -8,6 +8,7 @@ Kolmogorov–Smirnov statistic at its 10⁻⁴ critical value.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.stats import kstest, norm
@@ -59,3 +60,29 @@ def test_uniforms_stay_inside_the_open_interval():
     assert np.all((u > 0) & (u < 1))
     z = np.asarray(sprandom.ndtri(jnp.asarray(u)))
     assert np.all(np.isfinite(z)) and z.max() < 5.5 and z.min() > -5.5
+
+
+def _unit_grid():
+    """Every value ``to_unit`` can produce: the 2²³ points of the open grid."""
+    return np.asarray(sprandom.to_unit(jnp.arange(1 << 23, dtype=jnp.uint32) << 9, jnp.float32))
+
+
+def test_quantile_transform_is_accurate_on_the_whole_grid():
+    from scipy.special import ndtri
+
+    u = _unit_grid()
+    assert u.min() > 0 and u.max() < 1 and len(np.unique(u)) == 1 << 23
+    z = np.asarray(jax.jit(sprandom.ndtri)(jnp.asarray(u)), float)
+    assert np.max(np.abs(z - ndtri(u.astype(float)))) < 1e-6  # measured 9.1e-7
+
+
+def test_log_positive_matches_the_exact_log():
+    u = _unit_grid()
+    v = (np.float32(4) * u * (np.float32(1) - u)).astype(np.float32)  # what ndtri takes the log of
+    more = np.float32(2.0) ** np.arange(-126, 128, dtype=np.float32)  # every binade of the normal floats
+    rng = np.random.default_rng(0)
+    v = np.concatenate([v, more, more * rng.uniform(1, 2, more.size).astype(np.float32)])
+    got = np.asarray(jax.jit(sprandom.log_positive)(jnp.asarray(v)), float)
+    exact = np.log(v.astype(float))
+    err = np.abs(got - exact) / np.maximum(np.abs(exact), 1.0)  # relative, absolute near log = 0
+    assert np.max(err) < 1e-7  # measured 8.2e-8 (XLA's log: 9.2e-8)

@@ -11,24 +11,33 @@ repeats an uninterrupted one exactly (tested).
 The hash is Chris Wellons' ``lowbias32`` (two multiply–xorshift rounds per
 call): twice for each per-step key (a scalar, once per step for the whole
 batch), once per number on the path id's Weyl sequence ``id·φ ⊕ key``; normals
-come from the quantile transform (:func:`ndtri`).  Generator ``2`` (this one)
-hashes each number once; generator ``1`` (sessions before 2026-12-15, and the
-stored results made then) hashed it twice, ``lowbias32(lowbias32(id·φ ⊕ key) + key)``.
-The single round halved the hashing (a unicycle decision: about 7 % faster);
-bit-level checks over 2²² ids found no correlation between neighbouring ids,
-ids one bit apart, steps or streams beyond what 2²² fair bits show.
+come from the quantile transform (:func:`ndtri`).
+
+Versions (:data:`GENERATOR`, recorded with stored experiments):
+
+* ``1`` (sessions before 2026-12-15): each number hashed twice,
+  ``lowbias32(lowbias32(id·φ ⊕ key) + key)``;
+* ``2``: hashed once (a unicycle decision about 7 % faster); bit-level checks
+  over 2²² ids found no correlation between neighbouring ids, ids one bit
+  apart, steps or streams beyond what 2²² fair bits show;
+* ``3`` (this one): the same bits; in float32 the quantile transform takes its
+  logarithm from :func:`log_positive` instead of XLA's ``log``, which spends half
+  of its instructions on zeros, infinities and NaNs that a uniform on the open
+  grid never is (a unicycle decision about 12 % faster).  The normals differ
+  from version 2 by rounding only (both logs are within 1e-7 relative).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 _GOLDEN = np.uint32(0x9E3779B9)
 
 #: version of the random streams: recorded with stored experiments, which refuse to resume
 #: runs that another generator made (see ``saddlepath.experiments.store``)
-GENERATOR = 2
+GENERATOR = 3
 
 
 def mix32(x):
@@ -86,9 +95,10 @@ def ndtri(u):
     M. Giles' single-precision ``erfinv`` ("Approximating the erfinv function",
     GPU Computing Gems, 2011): one log, one square root and two short
     polynomials; no trigonometry, so it vectorizes well (about 2.5× faster than
-    Box–Muller on this CPU).  Absolute error below 1e-6 on the uniform grid."""
+    Box–Muller on this CPU).  Absolute error below 1e-6 on the uniform grid
+    (tested against SciPy over all 2²³ points)."""
     dtype = u.dtype
-    w = -jnp.log(4.0 * u * (1.0 - u))  # = −log(1 − x²), x = 2u − 1
+    w = -log_positive(4.0 * u * (1.0 - u))  # = −log(1 − x²), x = 2u − 1
     w1 = w - 2.5
     p1 = jnp.asarray(2.81022636e-08, dtype)
     for c in (3.43273939e-07, -3.5233877e-06, -4.39150654e-06, 0.00021858087, -0.00125372503,
@@ -101,6 +111,38 @@ def ndtri(u):
         p2 = c + p2 * w2
     p = jnp.where(w < 5.0, p1, p2)
     return jnp.asarray(np.sqrt(2.0), dtype) * p * (2.0 * u - 1.0)
+
+
+_SQRT_HALF_BITS = 0x3F3504F3  # float32 bit pattern of √½
+#: Cephes ``logf`` minimax coefficients of ``(log(1 + r) − r + r²/2) / r³`` on ``1 + r ∈ [√½, √2)``
+_LOG_POLY = (7.0376836292e-2, -1.1514610310e-1, 1.1676998740e-1, -1.2420140846e-1, 1.4249322787e-1,
+             -1.6668057665e-1, 2.0000714765e-1, -2.4999993993e-1, 3.3333331174e-1)
+
+
+def log_positive(v):
+    """Natural logarithm of positive, finite, normal numbers (float32; other dtypes: ``jnp.log``).
+
+    The exponent and the mantissa are split on the bits, with the mantissa taken
+    into ``[√½, √2)`` by offsetting the bits by those of ``√½`` (the musl ``logf``
+    reduction), and ``log(1 + r)`` is the Cephes ``logf`` polynomial: about 30
+    vector instructions against XLA's 70, which also handle zero, negative,
+    infinite and NaN arguments.  Zero, subnormal, negative, infinite or NaN
+    input gives a wrong finite number, so only call it where the argument is
+    known to be a positive normal float (here: ``4u(1 − u)`` for ``u`` on the
+    open 23-bit grid, at least 2.4e-7).  Relative error below 1e-7 (tested: 8.2e-8)."""
+    v = jnp.asarray(v)
+    if v.dtype != jnp.float32:
+        return jnp.log(v)
+    i = lax.bitcast_convert_type(v, jnp.int32) - jnp.int32(_SQRT_HALF_BITS)
+    e = lax.shift_right_arithmetic(i, jnp.int32(23)).astype(jnp.float32)  # v = 2^e · m, m ∈ [√½, √2)
+    m = lax.bitcast_convert_type((i & jnp.int32(0x007FFFFF)) + jnp.int32(_SQRT_HALF_BITS), jnp.float32)
+    r = m - 1.0
+    r2 = r * r
+    p = jnp.float32(_LOG_POLY[0])
+    for c in _LOG_POLY[1:]:
+        p = p * r + jnp.float32(c)
+    # log 2 split in two (Cephes): 0.693359375 is exact in a few bits, so e·ln2 adds without rounding
+    return (r + (p * r * r2 - 0.5 * r2 + jnp.float32(-2.12194440e-4) * e)) + jnp.float32(0.693359375) * e
 
 
 def normal_rows(key, ids, step, k: int, dtype) -> tuple:
