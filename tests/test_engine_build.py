@@ -2,7 +2,8 @@
 
 XLA compiles a ``while_loop`` into a single function only if its body holds no library
 call (a reduction over a tiny axis, a small matrix product, a sort, a scatter).  The engine
-and the library's safe sets write those as explicit multiply-adds; a regression would not
+writes those as explicit multiply-adds, and evaluates the user's one-state functions row by
+row (:mod:`saddlepath.soa`), so that a ``jnp.sum`` or ``A @ x`` there becomes adds too; a regression would not
 change any result, only make every decision about 1.5× slower, so it is checked here on the
 compiled program itself.
 """
@@ -28,6 +29,9 @@ def compiled_text(game, samples=10_000):
     return est._run.lower(packed, est.zero_alpha).compile().as_text()
 
 
+A2 = np.array([[0.0, 1.0], [-1.0, -0.2]])
+
+
 def _games():
     two_d = dict(G_u=np.eye(2), Sigma=0.3 * np.eye(2), R_u=np.eye(2), eta=1.0, T=0.5, dt=0.01)
     return {
@@ -35,6 +39,10 @@ def _games():
         "pursuit-evasion (bridge, ball complement)": sp.examples.pursuit_evasion(T=0.5),
         "box with bridge": sp.Game(safe_set=Box([-1.0, -1.0], [1.0, 1.0]), **two_d),
         "half-plane and ball": sp.Game(safe_set=HalfSpace([1.0, 2.0], 1.0) & Ball([0.0, 0.0], 2.0), **two_d),
+        # reductions and matrix products in the user's dynamics (evaluated row by row, saddlepath.soa)
+        "jnp.sum and A @ x in the dynamics": sp.Game(
+            safe_set=Box([-1.0, -1.0], [1.0, 1.0]), f=lambda x, t: A2 @ x - 0.5 * x * jnp.sum(x * x),
+            V=lambda x, t: jnp.linalg.norm(x), **two_d),
     }
 
 
@@ -46,9 +54,9 @@ def test_rollout_loops_compile_into_one_function_each(name):
     assert text.count('xla_cpu_small_call="true"') == loops, name
 
 
-def test_a_reduction_in_the_dynamics_changes_speed_not_results():
-    # jnp.sum over the state's coordinates may keep a loop kernel by kernel (a library call);
-    # the estimate is the one of the same dynamics written with explicit adds
+def test_a_reduction_in_the_dynamics_changes_nothing():
+    # jnp.sum over the state's coordinates, evaluated row by row (saddlepath.soa), gives the
+    # estimate of the same dynamics written with explicit adds
     kw = dict(safe_set=Box([-1.0, -1.0], [1.0, 1.0]), G_u=np.eye(2), Sigma=0.3 * np.eye(2), R_u=np.eye(2), eta=1.0,
               T=0.5, dt=0.01)
     g_sum = sp.Game(f=lambda x, t: -0.5 * x * jnp.sum(x * x), **kw)

@@ -24,6 +24,7 @@ References (1-D Brownian motion ``dx = μ dt + σ dw`` from ``x``, safe set
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -421,6 +422,52 @@ def test_compaction_does_not_change_results(pursuit_game):
     b = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, compaction=False)
     for fa, fb in zip(_fields(a), _fields(b), strict=True):
         np.testing.assert_array_equal(fa, fb)
+
+
+@pytest.mark.parametrize("t", [0.0, 0.37])
+def test_count_every_does_not_change_results(pursuit_game, t):
+    """Counting the alive paths every few steps only delays compaction and the end of the loop
+    (the extra steps past T are masked): every number stays the same, also where the remaining
+    steps are not a multiple of the block."""
+    from saddlepath.estimator import get_estimator
+    from saddlepath.rollout import EngineOptions
+
+    k0 = int(round(t / pursuit_game.dt))
+    x = np.asarray([PURSUIT_X0], np.float32)
+    out = []
+    for every in (1, 3, 8):
+        est = get_estimator(pursuit_game, 1, N_UNI, EngineOptions(count_every=every))
+        out.append(jax.device_get(est(x, k0, np.zeros(1, np.uint32), np.ones(1, bool), 52)))
+    assert out[0]["exit_fraction"][0] > 0
+    for other in out[1:]:
+        for name in out[0]:
+            np.testing.assert_array_equal(np.asarray(other[name]), np.asarray(out[0][name]), err_msg=name)
+    with pytest.raises(ValueError, match="count_every"):
+        get_estimator(pursuit_game, 1, 64, EngineOptions(count_every=0))(x, 0, np.zeros(1, np.uint32),
+                                                                          np.ones(1, bool), 1)
+
+
+def test_rollout_sums_do_not_depend_on_count_every(pursuit_game):
+    """The per-step sums of the cross-entropy update: a masked step past T adds nothing (it used
+    to be able to overwrite step N − 1's sums with zeros)."""
+    from saddlepath.rollout import EngineOptions, build_rollout
+
+    g = pursuit_game
+    P = 512
+    x = np.tile(np.asarray(PURSUIT_X0, np.float32), (P, 1))
+    ids = np.arange(P, dtype=np.uint32)
+    group = (ids % 2).astype(np.int32)
+    alpha = jnp.full((2, g.steps, g.k), 0.3, jnp.float32)
+    out = []
+    for every in (1, 8):
+        fn = build_rollout(g, P, EngineOptions(count_every=every, devices=1), proposal=True, accumulate=2)
+        run = jax.jit(lambda *a, fn=fn: (lambda r: (r.cost, r.sums))(fn(*a)))
+        out.append(run(x, np.ones(P, bool), ids, g.steps - 13, np.uint32(5), alpha, group,
+                       np.ones(P, np.float32), np.ones(P, np.float32)))
+    for name in ("num", "den", "dc"):
+        np.testing.assert_array_equal(np.asarray(out[0][1][name]), np.asarray(out[1][1][name]))
+    assert np.asarray(out[0][1]["den"])[:, -1].sum() > 0  # the last step has running paths
+    np.testing.assert_array_equal(np.asarray(out[0][0]), np.asarray(out[1][0]))
 
 
 def test_alive_first_is_the_stable_partition():

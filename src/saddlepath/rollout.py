@@ -37,6 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import random as sprandom
 from .game import Game
+from .soa import soa_vmap
 
 __all__ = ["EngineOptions", "RolloutOutput", "batch_limit", "build_rollout", "bridge_crossing_probability",
            "compiler_options", "device_count", "dtype_of", "padded_paths", "placement"]
@@ -53,6 +54,10 @@ class EngineOptions:
     shrink: float = 0.5  #: each compaction level keeps this fraction of the previous width
     devices: int | None = None  #: number of local devices to shard over (None: all)
     unroll: int = 1  #: Euler steps per loop iteration (steps past T are masked; >1 measured slower on CPU)
+    #: loop iterations between two counts of the alive paths (the test for the next compaction
+    #: level and for the end); the steps in between run regardless, masked past T.  Results do not
+    #: depend on it (tested)
+    count_every: int = 8
     #: most paths per device in one compiled estimator call: an estimator over many runs (a
     #: closed-loop batch) calls it on sub-batches of whole runs.  "auto": 10240 on CPU, where a
     #: bigger working set falls out of the core's cache (measured: one call for a 50-run
@@ -236,31 +241,34 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     if G and not proposal:
         raise ValueError("accumulate needs proposal=True (the sums are per proposal group)")
 
-    # Structure-of-arrays layout inside the loop: states are (n, P), so every
-    # coordinate is a contiguous vector and XLA's fused loops vectorize.  The drift is
-    # vmapped with the batch on the last axis of its result too (one contiguous row per
-    # coordinate): 73 → 68 ms per unicycle decision (one device, every path to the end)
-    # against per-coordinate vmaps stacked on axis 0, which XLA merged into one row-major
-    # (P, n) result and transposed inside the update and the exit check.
-    f_v = jax.vmap(game.drift, in_axes=(1, None), out_axes=1)
-    V_v = jax.vmap(game.state_cost, in_axes=(1, None))
-    psi_v = jax.vmap(game.terminal_cost, in_axes=1)
-    Sig_v = jax.vmap(game.Sigma_at, in_axes=(1, None), out_axes=2)  # (n, k, P)
+    # Structure-of-arrays layout inside the loop: states are (n, P), so every coordinate is a
+    # contiguous vector and XLA's fused loops vectorize.  The user's one-state functions are
+    # evaluated row by row (saddlepath.soa): a vmapped jnp.stack is a (P, n) array that XLA:CPU
+    # writes interleaved and computes once per entry, and a jnp.sum or A @ x is a library call.
+    # (unicycle: 4–5 % faster per decision, both layouts measured interleaved in one process)
+    vm = soa_vmap
+    f_v = vm(game.drift, (True, False))
+    V_v = vm(game.state_cost, (True, False))
+    psi_v = vm(game.terminal_cost, (True,))
+    Sig_v = vm(game.Sigma_at, (True, False))  # (n, k, P)
     if use_bridge:
-        sdf_vg = jax.vmap(jax.value_and_grad(sdf), in_axes=1, out_axes=(0, 1))
+        sdf_vg = vm(jax.value_and_grad(sdf), (True,))
     else:
-        margin = game.safe_set.margin
+        margin_v = vm(game.safe_set.margin, (True,))
 
         def sdf_vg(x):
-            return jax.vmap(margin, in_axes=1)(x), None
+            return margin_v(x), None
 
     def sdf_v(x):
         """Margin (and gradient with the bridge) in the engine's dtype: JAX's x64 mode would
         otherwise promote a float32 state against a set's float constants."""
         m, g = sdf_vg(x)
         return m.astype(dt_), None if g is None else g.astype(dt_)
-    fb_v = jax.vmap(feedback, in_axes=(1, None), out_axes=1) if feedback is not None else None
+    fb_v = vm(feedback, (True, False)) if feedback is not None else None
     unroll = max(1, int(opts.unroll))
+    every = int(opts.count_every)
+    if every < 1:
+        raise ValueError(f"EngineOptions.count_every must be a positive int, got {opts.count_every!r}")
 
     def one_step(k, s, key, alpha):
         t = jnp.asarray(t0, dt_) + k.astype(dt_) * jnp.asarray(dt, dt_)
@@ -312,9 +320,15 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         kk = jnp.minimum(k, N - 1)
         num = jnp.stack([seg(wl * eps[j]) for j in range(kdim)], axis=-1)  # (G, k)
         z = jnp.int32(0)
-        return dict(num=lax.dynamic_update_slice(acc["num"], num[:, None, :], (z, kk, z)),
-                    den=lax.dynamic_update_slice(acc["den"], seg(wl)[:, None], (z, kk)),
-                    dc=lax.dynamic_update_slice(acc["dc"], seg(wl * s["coef"])[:, None], (z, kk)))
+
+        def add(a, v, idx):
+            # added to what the slot holds (zero, unless this is a masked step past T, which adds
+            # zero): a step past T (the loop runs whole blocks of steps) must not overwrite step N − 1
+            v = v.reshape(v.shape[:1] + (1,) + v.shape[1:])
+            return lax.dynamic_update_slice(a, lax.dynamic_slice(a, idx, v.shape) + v, idx)
+
+        return dict(num=add(acc["num"], num, (z, kk, z)), den=add(acc["den"], seg(wl), (z, kk)),
+                    dc=add(acc["dc"], seg(wl * s["coef"]), (z, kk)))
 
     def local(x, alive, ids, k0, key, alpha, group, coef, weight):
         x = x.astype(dt_).T  # (n, P)
@@ -332,13 +346,20 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
             state["w"] = weight.astype(dt_)
         out = dict(x=state["x"], alive=state["alive"], srun=state["srun"], lr=state["lr"])
 
-        def body(carry):
+        def steps(carry):
             k, s, acc = carry
             for j in range(unroll):
                 s, eps, live = one_step(k + j, s, key, alpha)
                 if G:
                     acc = accumulate_step(acc, k + j, s, eps, live)
             return k + unroll, s, acc
+
+        def body(carry):
+            # the exit test counts the alive paths (a pass over the batch, in scalar code on the
+            # CPU): between two tests the loop runs a block of steps, masked past T
+            if every == 1:
+                return steps(carry)
+            return lax.fori_loop(0, every, lambda j, c: steps(c), carry)
 
         def take(s, order):
             return {name: (v[:, order] if v.ndim == 2 else v[order]) for name, v in s.items()}
