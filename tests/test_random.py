@@ -73,7 +73,9 @@ def test_quantile_transform_is_accurate_on_the_whole_grid():
     u = _unit_grid()
     assert u.min() > 0 and u.max() < 1 and len(np.unique(u)) == 1 << 23
     z = np.asarray(jax.jit(sprandom.ndtri)(jnp.asarray(u)), float)
-    assert np.max(np.abs(z - ndtri(u.astype(float)))) < 1e-6  # measured 9.1e-7
+    err = np.abs(z - ndtri(u.astype(float)))
+    assert np.max(err) < 1e-6  # measured 8.4e-7
+    assert np.max(err / np.abs(ndtri(u.astype(float)))) < 1e-6  # relative, near 0 too: measured 4.8e-7
 
 
 def test_log_positive_matches_the_exact_log():

@@ -20,11 +20,13 @@ Versions (:data:`GENERATOR`, recorded with stored experiments):
 * ``2``: hashed once (a unicycle decision about 7 % faster); bit-level checks
   over 2²² ids found no correlation between neighbouring ids, ids one bit
   apart, steps or streams beyond what 2²² fair bits show;
-* ``3`` (this one): the same bits; in float32 the quantile transform takes its
-  logarithm from :func:`log_positive` instead of XLA's ``log``, which spends half
-  of its instructions on zeros, infinities and NaNs that a uniform on the open
-  grid never is (a unicycle decision about 12 % faster).  The normals differ
-  from version 2 by rounding only (both logs are within 1e-7 relative).
+* ``3`` (this one): the same bits; the quantile transform is one polynomial in
+  ``w = −log(1 − x²)`` (:func:`ndtri`) instead of M. Giles' two-branch
+  ``erfinv``, and in float32 its logarithm comes from :func:`log_positive`
+  instead of XLA's ``log``, which spends half of its instructions on zeros,
+  infinities and NaNs that a uniform on the open grid never is.  A unicycle
+  decision is about 15 % faster; the normals differ from version 2 by at most
+  2e-6 (both transforms are within 1e-6 of the exact quantile).
 """
 
 from __future__ import annotations
@@ -89,27 +91,32 @@ def to_unit(b, dtype):
     return ((b >> 9).astype(dtype) + 0.5) * dtype(1.0 / 8388608.0)
 
 
-def ndtri(u):
-    """Standard normal quantile of ``u`` in (0, 1): ``√2 · erfinv(2u − 1)``.
+#: ``erfinv(x)/x`` as a polynomial in ``z = 2w/15.5 − 1``, ``w = −log(1 − x²)``, highest degree first
+#: (fitted by ``scripts/fit_quantile.py``: Chebyshev least squares, relative weight, degree 14)
+_QUANTILE_POLY = (0.005416586750278804, -0.007552852043057644, -0.01398863746519461, 0.029202562799425597,
+                  -0.006002794481808047, -0.020215281017088922, 0.02949640182232014, -0.03976384284855901,
+                  0.04347149433888484, -0.02174298953913596, -0.02930926210769773, 0.1183379154549348,
+                  -0.31490208661271957, 1.3867185793680619, 2.617029506236259)
 
-    M. Giles' single-precision ``erfinv`` ("Approximating the erfinv function",
-    GPU Computing Gems, 2011): one log, one square root and two short
-    polynomials; no trigonometry, so it vectorizes well (about 2.5× faster than
-    Box–Muller on this CPU).  Absolute error below 1e-6 on the uniform grid
-    (tested against SciPy over all 2²³ points)."""
+
+def ndtri(u):
+    """Standard normal quantile of ``u`` on the uniform grid of :func:`to_unit`: ``√2 · erfinv(2u − 1)``.
+
+    ``erfinv(x)/x`` is an analytic function of ``w = −log(1 − x²)``, and one
+    polynomial of degree 14 in ``w`` covers the grid's whole range ``w ≤ 15.25``
+    (|z| ≤ 5.3): one logarithm (:func:`log_positive`) and 15 multiply–adds, no
+    branch.  M. Giles' single-precision ``erfinv`` (GPU Computing Gems, 2011),
+    which generators 1 and 2 used, evaluates two polynomials and a square root
+    for every number and selects one; this is about 5 % faster per unicycle
+    decision.  Absolute error below 1e-6 (8.4e-7, relative 4.8e-7), tested
+    against SciPy over all 2²³ points of the grid; outside the grid (``w`` above
+    15.5, ``u`` within 2⁻²⁴ of 0 or 1) the polynomial is not fitted."""
     dtype = u.dtype
     w = -log_positive(4.0 * u * (1.0 - u))  # = −log(1 − x²), x = 2u − 1
-    w1 = w - 2.5
-    p1 = jnp.asarray(2.81022636e-08, dtype)
-    for c in (3.43273939e-07, -3.5233877e-06, -4.39150654e-06, 0.00021858087, -0.00125372503,
-              -0.00417768164, 0.246640727, 1.50140941):
-        p1 = c + p1 * w1
-    w2 = jnp.sqrt(w) - 3.0
-    p2 = jnp.asarray(-0.000200214257, dtype)
-    for c in (0.000100950558, 0.00134934322, -0.00367342844, 0.00573950773, -0.0076224613,
-              0.00943887047, 1.00167406, 2.83297682):
-        p2 = c + p2 * w2
-    p = jnp.where(w < 5.0, p1, p2)
+    z = w * jnp.asarray(2.0 / 15.5, dtype) - 1.0
+    p = jnp.asarray(_QUANTILE_POLY[0], dtype)
+    for c in _QUANTILE_POLY[1:]:
+        p = p * z + jnp.asarray(c, dtype)
     return jnp.asarray(np.sqrt(2.0), dtype) * p * (2.0 * u - 1.0)
 
 

@@ -277,13 +277,21 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         # row: a stacked (k, P) result is one concatenate fusion, which evaluates each row's
         # generator separately per output element and vectorizes worse
         eps = jnp.stack(lax.optimization_barrier(sprandom.normal_rows(key, s["ids"], k, kdim, dt_)))  # (k, P)
+        drift = f_v(xk, t)
         if Sig_c is not None:
-            noise_dir = _const_matvec(Sig_c, eps, dt_)
+            # row by row: a coordinate without noise (a zero row of Σ) gets none, where a (n, P)
+            # noise array would be written with zero rows and read back every step
+            rows = []
+            for i in range(Sig_c.shape[0]):
+                r = xk[i] + drift[i] * dt
+                terms = [float(Sig_c[i, j]) * eps[j] for j in range(kdim) if Sig_c[i, j] != 0]
+                rows.append(r + sum(terms[1:], terms[0]) * sqrt_dt if terms else r)
+            xn = jnp.stack(rows)
         else:
             SgB = Sig_v(xk, t)
-            noise_dir = _matvec_soa(SgB, eps)
-        # (casts: a no-op unless JAX's x64 mode promotes float32 dynamics or sets to float64)
-        xn = (xk + f_v(xk, t) * dt + noise_dir * sqrt_dt).astype(dt_)
+            xn = xk + drift * dt + _matvec_soa(SgB, eps) * sqrt_dt
+        # (cast: a no-op unless JAX's x64 mode promotes float32 dynamics or sets to float64)
+        xn = xn.astype(dt_)
         lr = s["lr"]
         if proposal:
             a = alpha[s["group"], jnp.minimum(k, N - 1)].astype(dt_).T  # (k, P)
