@@ -27,6 +27,7 @@ CASES = {
     "outer product, transpose": (lambda x, t: (jnp.outer(x, x).T, jnp.flip(x)), 3),
     "matrix-valued (a noise matrix)": (lambda x, t: jnp.diag(x) * 0.1 + t, 3),
     "pytree out, a shared row": (lambda x, t: {"a": x[0], "b": (2 * x, jnp.zeros(2))}, 3),
+    "a stack of rows and constants": (lambda x, t: jnp.stack([x[0], 0.0, t, x[1] * 2.0]), 3),
     "max, where, integer ops": (lambda x, t: jnp.where(jnp.max(x) > 0, x, -x) * (x.astype(jnp.int32) % 3), 3),
 }
 
@@ -37,6 +38,7 @@ def test_rows_equal_vmap(name):
     x = jnp.asarray(np.random.default_rng(0).normal(size=(n, 37)), jnp.float32)
     want = jax.vmap(fn, in_axes=(1, None), out_axes=-1)(x, 0.3)
     got = jax.jit(soa_vmap(fn, (True, False)))(x, 0.3)
+    assert soa.fallback_reason(fn, (True, False), jnp.zeros(n), jnp.float32(0.3)) is None  # the rows, not vmap
     assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
     for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
         assert g.shape == w.shape and g.dtype == w.dtype

@@ -93,9 +93,9 @@ def soa_vmap(fn: Callable, batched: tuple[bool, ...]) -> Callable:
         try:
             ins = [_to_rows(a, P) if b else a for a, b in zip(args, batched)]
             outs = _eval(closed.jaxpr, closed.consts, ins, P)
-        except _Unsupported:
-            return vmapped(*args)
-        leaves = [_from_rows(o, P, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
+            leaves = [_from_rows(o, P, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
+        except Exception:  # noqa: BLE001  an operation it does not know, or a case it gets wrong: vmap
+            return vmapped(*args)  # (and vmap raises the function's own errors, if any)
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), leaves)
 
     call.__wrapped__ = fn
@@ -111,13 +111,15 @@ def fallback_reason(fn: Callable, batched: tuple[bool, ...], *args) -> str | Non
     closed = jax.make_jaxpr(fn)(*args)
 
     def run(*a):
-        _eval(closed.jaxpr, closed.consts, [_to_rows(v, P) if b else v for v, b in zip(a, batched)], P)
-        return 0
+        outs = _eval(closed.jaxpr, closed.consts, [_to_rows(v, P) if b else v for v, b in zip(a, batched)], P)
+        return [_from_rows(o, P, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
 
     try:
         jax.make_jaxpr(run)(*batched_args)
     except _Unsupported as e:
         return str(e) or "unsupported"
+    except Exception as e:  # noqa: BLE001  (soa_vmap falls back on any error)
+        return f"{type(e).__name__}: {e}"
     return None
 
 
@@ -135,10 +137,8 @@ def _from_rows(v, P: int, aval):
     if not isinstance(v, _Rows):  # shared by the whole batch
         v = jnp.asarray(v, aval.dtype)
         return jnp.broadcast_to(v[..., None], v.shape + (P,))
-    if v.a.ndim == 0:
-        return v.a[()]
-    flat = [r for r in v.a.reshape(-1)]
-    return jnp.stack(flat).reshape(v.a.shape + (P,))
+    flat = [_row(r, P, aval.dtype) for r in v.a.reshape(-1)]  # an entry may be a shared constant
+    return flat[0] if v.a.ndim == 0 else jnp.stack(flat).reshape(v.a.shape + (P,))
 
 
 def _as_object(v, P: int, dtype) -> np.ndarray:
@@ -189,7 +189,9 @@ def _eval(jaxpr, consts, args, P: int) -> list:
                     outs = eqn.primitive.bind(*ins, **params)
             outs = outs if eqn.primitive.multiple_results else [outs]
         elif name in _CALLS:
-            sub = eqn.params[_CALLS[name]]
+            sub = eqn.params.get(_CALLS[name])
+            if sub is None:
+                raise _Unsupported(f"{name} without {_CALLS[name]}")
             if hasattr(sub, "jaxpr"):
                 outs = _eval(sub.jaxpr, sub.consts, ins, P)
             else:
