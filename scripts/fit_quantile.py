@@ -21,7 +21,8 @@ g = np.where(x > 0, ss.erfinv(x) / np.maximum(x, 1e-300), np.sqrt(np.pi) / 2)
 coef = C.cheb2poly(C.chebfit(2 * w / W - 1, g, DEG, w=1 / g))[::-1]  # highest degree first
 print("_QUANTILE_POLY = (" + ", ".join(repr(float(c)) for c in coef) + ")")
 
-# the transform as the engine evaluates it (float32), on every point of the 23-bit grid
+# the transform in float32 on every point of the 23-bit grid (the logarithm here is float64's,
+# rounded; tests/test_random.py checks the engine's own, saddlepath.random.log_positive)
 u = (np.arange(2**23, dtype=np.uint32).astype(np.float32) + np.float32(0.5)) * np.float32(2.0**-23)
 wf = (-np.log((np.float32(4) * u * (np.float32(1) - u)).astype(np.float64))).astype(np.float32)
 z = (wf * np.float32(2 / W) - np.float32(1)).astype(np.float32)

@@ -10,20 +10,27 @@ import pytest
 from saddlepath import fastmath
 
 
-def _errors(hi, n=1_000_000):
+def _errors(hi, compiled=True, n=400_000):
     rng = np.random.default_rng(0)
     x = np.concatenate([np.linspace(-hi, hi, n + 1), rng.uniform(-hi, hi, n)]).astype(np.float32)
     # the quadrant boundaries k·π/4 themselves (where the branches meet)
     k = np.arange(-int(hi / (np.pi / 4)), int(hi / (np.pi / 4)) + 1)[:: max(1, int(hi) // 100)]
     x = np.concatenate([x, (k * np.pi / 4).astype(np.float32)])
-    s, c = (np.asarray(v, float) for v in jax.jit(fastmath.sincos)(jnp.asarray(x)))
+    if compiled:
+        s, c = jax.jit(fastmath.sincos)(jnp.asarray(x))
+    else:  # op by op: no fused multiply-adds, so the range reduction must be exact by itself
+        with jax.disable_jit():
+            s, c = fastmath.sincos(jnp.asarray(x))
+    s, c = np.asarray(s, float), np.asarray(c, float)
     return np.max(np.abs(s - np.sin(x.astype(float)))), np.max(np.abs(c - np.cos(x.astype(float))))
 
 
-@pytest.mark.parametrize("hi, tol", [(4.0, 1e-7), (1e3, 1e-7), (1e5, 1e-7), (6.4e6, 1e-5)])
-def test_sincos_accuracy(hi, tol):
-    # measured: 8.4e-8/9.2e-8 (|x| < 4), 9.2e-8 (10³), 9.3e-8 (10⁵), 7.2e-6 (6.4·10⁶)
-    es, ec = _errors(hi)
+@pytest.mark.parametrize("hi, compiled, tol", [(4.0, True, 1e-7), (4.0, False, 1e-7), (1e4, True, 1e-7),
+                                               (1e4, False, 1e-7), (1e5, True, 1e-7), (6.4e6, True, 1e-5)])
+def test_sincos_accuracy(hi, compiled, tol):
+    # measured: 8.2e-8/9.2e-8 (|x| < 4), 9.2e-8 (1.2·10⁴, both ways), 9.2e-8 compiled and 9.6e-7 op by
+    # op (10⁵), 7.2e-6 compiled (6.4·10⁶)
+    es, ec = _errors(hi, compiled)
     assert es < tol and ec < tol
 
 

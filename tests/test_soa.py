@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax import lax
 
 import saddlepath as sp
 from saddlepath import soa
@@ -27,6 +28,9 @@ CASES = {
     "outer product, transpose": (lambda x, t: (jnp.outer(x, x).T, jnp.flip(x)), 3),
     "matrix-valued (a noise matrix)": (lambda x, t: jnp.diag(x) * 0.1 + t, 3),
     "pytree out, a shared row": (lambda x, t: {"a": x[0], "b": (2 * x, jnp.zeros(2))}, 3),
+    "a product in another dtype": (lambda x, t: lax.dot_general(
+        x.astype(jnp.bfloat16), x.astype(jnp.bfloat16), (((0,), (0,)), ((), ())),
+        preferred_element_type=jnp.float32), 3),
     "a stack of rows and constants": (lambda x, t: jnp.stack([x[0], 0.0, t, x[1] * 2.0]), 3),
     "max, where, integer ops": (lambda x, t: jnp.where(jnp.max(x) > 0, x, -x) * (x.astype(jnp.int32) % 3), 3),
 }
@@ -70,6 +74,12 @@ def test_rows_compile_without_interleaved_arrays_or_library_calls():
     vm = jax.jit(jax.vmap(fn, in_axes=(1, None), out_axes=-1)).lower(x, 0.0).as_text()
     assert "dot_general" in vm and "reduce" in vm  # what jax.vmap gives
     assert "dot_general" not in text and "reduce" not in text and "64x3" not in text
+
+
+def test_a_python_scalar_stays_weakly_typed():
+    fn = lambda x, t: x * t  # noqa: E731
+    x = jnp.ones((2, 5), jnp.float16)
+    assert soa_vmap(fn, (True, False))(x, 0.3).dtype == jax.vmap(fn, in_axes=(1, None), out_axes=-1)(x, 0.3).dtype
 
 
 def test_wrong_argument_count():

@@ -2,9 +2,11 @@
 
 XLA's CPU backend evaluates ``sin``/``cos`` with a slow generic routine (about
 5 ns per element here, more than the rest of a unicycle step together).  These
-float32 versions use Cody–Waite range reduction by π/2 and the Cephes minimax
-polynomials, all plain multiply–adds that vectorize: absolute error below
-1e-7 for ``|x| < 10⁵`` and 1e-5 up to 6.4·10⁶ (tests/test_fastmath.py).  The quadrant comes from the bits
+float32 versions use Cody–Waite range reduction by π/2 (three parts with trailing
+zero bits, so the reduction is exact for |x| < 1.2·10⁴ whether or not the compiler
+fuses multiply–adds) and the Cephes minimax polynomials, all plain multiply–adds
+that vectorize: absolute error below 1e-7 for ``|x| < 10⁴`` (tested compiled and
+op by op), and below 1e-5 up to 6.4·10⁶ compiled (tests/test_fastmath.py).  The quadrant comes from the bits
 of a shifted float, which holds it for ``|x| < 6.5·10⁶``; beyond, the result
 is NaN (which the engine reports as non-finite dynamics), not a wrong number.
 In float64 they defer to ``jnp.sin``/``jnp.cos``.
@@ -18,8 +20,10 @@ from jax import lax
 
 __all__ = ["sincos", "sin", "cos"]
 
-_PIO2_HI = np.float32(1.5707963705062866)
-_PIO2_LO = np.float32(-4.371139000186243e-08)
+# π/2 in three parts with trailing zero bits (Cephes sinf's split of π/4, doubled)
+_DP1 = np.float32(1.5703125)
+_DP2 = np.float32(4.837512969970703125e-4)
+_DP3 = np.float32(7.54978995489188216e-8)
 _TWO_OVER_PI = np.float32(0.6366197723675814)
 _SHIFTER = np.float32(12582912.0)  # 1.5 · 2²³
 _LIMIT = np.float32(6.5e6)  # |2x/π| < 2²² = 4.19·10⁶ (and 6.5e6 · 2/π = 4.14·10⁶)
@@ -34,7 +38,7 @@ def sincos(x):
     # the quadrant q mod 4 from the low bits of q + 1.5·2²³ (exact for |q| < 2²²), without a
     # float-to-int conversion and its saturation checks (five instructions per element)
     qi = lax.bitcast_convert_type(q + _SHIFTER, jnp.int32)
-    r = (x - q * _PIO2_HI) - q * _PIO2_LO
+    r = ((x - q * _DP1) - q * _DP2) - q * _DP3  # exact products for |q| < 2¹³, with or without FMA
     z = r * r
     s = r + r * z * ((-1.9515295891e-4 * z + 8.3321608736e-3) * z - 1.6666654611e-1)
     c = 1.0 - 0.5 * z + z * z * ((2.443315711809948e-5 * z - 1.388731625493765e-3) * z + 4.166664568298827e-2)

@@ -104,7 +104,7 @@ def ndtri(u):
 
     ``erfinv(x)/x`` is an analytic function of ``w = −log(1 − x²)``, and one
     polynomial of degree 14 in ``w`` covers the grid's whole range ``w ≤ 15.25``
-    (|z| ≤ 5.3): one logarithm (:func:`log_positive`) and 15 multiply–adds, no
+    (normals up to 5.3 in magnitude): one logarithm (:func:`log_positive`) and 15 multiply–adds, no
     branch.  M. Giles' single-precision ``erfinv`` (GPU Computing Gems, 2011),
     which generators 1 and 2 used, evaluates two polynomials and a square root
     for every number and selects one; this is about 5 % faster per unicycle

@@ -52,7 +52,7 @@ _REDUCERS = {"reduce_sum": lax.add, "reduce_max": lax.max, "reduce_min": lax.min
              "reduce_and": lax.bitwise_and, "reduce_or": lax.bitwise_or}
 _CALLS = {"pjit": "jaxpr", "jit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
           "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr",
-          "remat": "jaxpr", "checkpoint": "jaxpr"}
+          "remat": "jaxpr", "remat2": "jaxpr", "checkpoint": "jaxpr"}
 
 
 class _Unsupported(Exception):
@@ -78,7 +78,11 @@ def soa_vmap(fn: Callable, batched: tuple[bool, ...]) -> Callable:
     ``batched[i]`` says whether argument ``i`` carries a batch (shape ``S + (P,)``
     for a per-state shape ``S``) or is shared by the whole batch.  The call
     ``soa_vmap(fn, batched)(*args)`` equals ``jax.vmap(fn, in_axes=…, out_axes=-1)``
-    with ``in_axes`` the last axis for batched arguments and ``None`` otherwise."""
+    with ``in_axes`` the last axis for batched arguments and ``None`` otherwise, in
+    value (a gradient of ``fn`` taken inside ``fn`` is part of its jaxpr and fine).
+    Differentiating *through* the result is not supported: the function's calls are
+    inlined, so a ``custom_jvp``/``custom_vjp`` rule in it would be lost.  The engine
+    never differentiates its rollouts."""
     batched = tuple(bool(b) for b in batched)
     in_axes = tuple(-1 if b else None for b in batched)
     vmapped = jax.vmap(fn, in_axes=in_axes, out_axes=-1)
@@ -88,7 +92,8 @@ def soa_vmap(fn: Callable, batched: tuple[bool, ...]) -> Callable:
             raise TypeError(f"expected {len(batched)} arguments, got {len(args)}")
         args = [jnp.asarray(a) for a in args]
         P = next(a.shape[-1] for a, b in zip(args, batched) if b)
-        one = [jax.ShapeDtypeStruct(a.shape[:-1] if b else a.shape, a.dtype) for a, b in zip(args, batched)]
+        one = [jax.ShapeDtypeStruct(a.shape[:-1] if b else a.shape, a.dtype, weak_type=a.weak_type)
+               for a, b in zip(args, batched)]
         closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*one)
         try:
             ins = [_to_rows(a, P) if b else a for a, b in zip(args, batched)]
@@ -159,7 +164,7 @@ def _as_object(v, P: int, dtype) -> np.ndarray:
 def _row(e, P: int, dtype):
     """One entry as a ``(P,)`` row of ``dtype``."""
     if isinstance(e, jax.Array) and e.shape == (P,) and not _is_concrete(e):
-        return e
+        return e if e.dtype == dtype else lax.convert_element_type(e, dtype)
     e = jnp.asarray(e, dtype)
     return e if e.shape == (P,) else lax.broadcast_in_dim(e, (P,), ())
 
