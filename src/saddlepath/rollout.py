@@ -144,14 +144,21 @@ def _crossing(d0, d1, sd, dt: float):
     return jnp.where(sd > 0, jnp.exp(expo), 0.0)
 
 
-def _const_matvec(A: np.ndarray, v, dtype):
-    """``A @ v`` for a small constant matrix and ``v`` of shape (k, P), as fused
-    multiply-adds that skip zero entries (a tiny matmul would be a library call)."""
+def _const_matvec_rows(A: np.ndarray, v) -> list:
+    """The rows of ``A @ v`` for a small constant matrix and ``v`` of shape (k, P), as fused
+    multiply-adds that skip zero entries (a tiny matmul would be a library call); ``None`` for a
+    zero row of ``A``."""
     rows = []
     for i in range(A.shape[0]):
         terms = [float(A[i, j]) * v[j] for j in range(A.shape[1]) if A[i, j] != 0]
-        rows.append(sum(terms[1:], terms[0]) if terms else jnp.zeros(v.shape[1:], dtype))
-    return jnp.stack(rows)
+        rows.append(sum(terms[1:], terms[0]) if terms else None)
+    return rows
+
+
+def _const_matvec(A: np.ndarray, v, dtype):
+    """``A @ v`` (see :func:`_const_matvec_rows`) stacked, zero rows included."""
+    zero = jnp.zeros(v.shape[1:], dtype)
+    return jnp.stack([zero if r is None else r for r in _const_matvec_rows(A, v)])
 
 
 def _rowsum(v):
@@ -246,15 +253,14 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     # evaluated row by row (saddlepath.soa): a vmapped jnp.stack is a (P, n) array that XLA:CPU
     # writes interleaved and computes once per entry, and a jnp.sum or A @ x is a library call.
     # (unicycle: 4–5 % faster per decision, both layouts measured interleaved in one process)
-    vm = soa_vmap
-    f_v = vm(game.drift, (True, False))
-    V_v = vm(game.state_cost, (True, False))
-    psi_v = vm(game.terminal_cost, (True,))
-    Sig_v = vm(game.Sigma_at, (True, False))  # (n, k, P)
+    f_v = soa_vmap(game.drift, (True, False))
+    V_v = soa_vmap(game.state_cost, (True, False))
+    psi_v = soa_vmap(game.terminal_cost, (True,))
+    Sig_v = soa_vmap(game.Sigma_at, (True, False))  # (n, k, P)
     if use_bridge:
-        sdf_vg = vm(jax.value_and_grad(sdf), (True,))
+        sdf_vg = soa_vmap(jax.value_and_grad(sdf), (True,))
     else:
-        margin_v = vm(game.safe_set.margin, (True,))
+        margin_v = soa_vmap(game.safe_set.margin, (True,))
 
         def sdf_vg(x):
             return margin_v(x), None
@@ -264,7 +270,7 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         otherwise promote a float32 state against a set's float constants."""
         m, g = sdf_vg(x)
         return m.astype(dt_), None if g is None else g.astype(dt_)
-    fb_v = vm(feedback, (True, False)) if feedback is not None else None
+    fb_v = soa_vmap(feedback, (True, False)) if feedback is not None else None
     unroll = max(1, int(opts.unroll))
     every = int(opts.count_every)
     if every < 1:
@@ -281,12 +287,9 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         if Sig_c is not None:
             # row by row: a coordinate without noise (a zero row of Σ) gets none, where a (n, P)
             # noise array would be written with zero rows and read back every step
-            rows = []
-            for i in range(Sig_c.shape[0]):
-                r = xk[i] + drift[i] * dt
-                terms = [float(Sig_c[i, j]) * eps[j] for j in range(kdim) if Sig_c[i, j] != 0]
-                rows.append(r + sum(terms[1:], terms[0]) * sqrt_dt if terms else r)
-            xn = jnp.stack(rows)
+            rows = [xk[i] + drift[i] * dt for i in range(xk.shape[0])]
+            noise = _const_matvec_rows(Sig_c, eps)
+            xn = jnp.stack([r if e is None else r + e * sqrt_dt for r, e in zip(rows, noise)])
         else:
             SgB = Sig_v(xk, t)
             xn = xk + drift * dt + _matvec_soa(SgB, eps) * sqrt_dt

@@ -96,9 +96,7 @@ def soa_vmap(fn: Callable, batched: tuple[bool, ...]) -> Callable:
                for a, b in zip(args, batched)]
         closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*one)
         try:
-            ins = [_to_rows(a, P) if b else a for a, b in zip(args, batched)]
-            outs = _eval(closed.jaxpr, closed.consts, ins, P)
-            leaves = [_from_rows(o, P, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
+            leaves = _by_rows(closed, batched, args, P)
         except Exception:  # noqa: BLE001  an operation it does not know, or a case it gets wrong: vmap
             return vmapped(*args)  # (and vmap raises the function's own errors, if any)
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), leaves)
@@ -114,13 +112,8 @@ def fallback_reason(fn: Callable, batched: tuple[bool, ...], *args) -> str | Non
     batched_args = [jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + (P,)) if b else jnp.asarray(a)
                     for a, b in zip(args, batched)]
     closed = jax.make_jaxpr(fn)(*args)
-
-    def run(*a):
-        outs = _eval(closed.jaxpr, closed.consts, [_to_rows(v, P) if b else v for v, b in zip(a, batched)], P)
-        return [_from_rows(o, P, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
-
     try:
-        jax.make_jaxpr(run)(*batched_args)
+        jax.make_jaxpr(lambda *a: _by_rows(closed, batched, a, P))(*batched_args)
     except _Unsupported as e:
         return str(e) or "unsupported"
     except Exception as e:  # noqa: BLE001  (soa_vmap falls back on any error)
@@ -128,7 +121,14 @@ def fallback_reason(fn: Callable, batched: tuple[bool, ...], *args) -> str | Non
     return None
 
 
-def _to_rows(a, P: int) -> _Rows:
+def _by_rows(closed, batched, args, P: int) -> list:
+    """The flat results of ``closed`` (one state's jaxpr) on batched ``args``, evaluated row by row."""
+    ins = [_to_rows(a) if b else a for a, b in zip(args, batched)]
+    outs = _eval(closed.jaxpr, closed.consts, ins, P)
+    return [_from_rows(o, P, v.aval) for o, v in zip(outs, closed.jaxpr.outvars)]
+
+
+def _to_rows(a) -> _Rows:
     shape = a.shape[:-1]
     if math.prod(shape) > MAX_ENTRIES:
         raise _Unsupported(f"per-state array of shape {shape}")
@@ -146,7 +146,7 @@ def _from_rows(v, P: int, aval):
     return flat[0] if v.a.ndim == 0 else jnp.stack(flat).reshape(v.a.shape + (P,))
 
 
-def _as_object(v, P: int, dtype) -> np.ndarray:
+def _as_object(v) -> np.ndarray:
     """Entries of a shared value as an object array of ``(P,)`` rows (or concrete scalars)."""
     if isinstance(v, _Rows):
         return v.a
@@ -154,10 +154,9 @@ def _as_object(v, P: int, dtype) -> np.ndarray:
     if math.prod(shape) > MAX_ENTRIES:
         raise _Unsupported(f"shared array of shape {shape}")
     out = np.empty(shape, dtype=object)
-    conc = _is_concrete(v)
-    arr = np.asarray(v) if conc else v
+    arr = np.asarray(v) if _is_concrete(v) else v  # concrete entries stay concrete (zeros are skipped)
     for idx in np.ndindex(*shape):
-        out[idx] = arr[idx] if conc else v[idx]
+        out[idx] = arr[idx]
     return out
 
 
@@ -215,14 +214,14 @@ def _rule(eqn, ins, P: int):
     if len(eqn.outvars) != 1:
         raise _Unsupported(name)
     if name in _ELEMENTWISE or (name == "bitcast_convert_type" and out_aval.shape == eqn.invars[0].aval.shape):
-        arrs = [_as_object(i, P, d) for i, d in zip(ins, dtypes)]
+        arrs = [_as_object(i) for i in ins]
         shape = out_aval.shape
         arrs = [np.broadcast_to(a, shape) for a in arrs]
         out = np.empty(shape, dtype=object)
         for idx in np.ndindex(*shape):
             out[idx] = eqn.primitive.bind(*[_row(a[idx], P, d) for a, d in zip(arrs, dtypes)], **p)
         return _Rows(out)
-    a = _as_object(ins[0], P, dtypes[0])
+    a = _as_object(ins[0])
     if name == "slice":
         st = p["strides"] or (1,) * a.ndim
         return _Rows(a[tuple(slice(s, e, k) for s, e, k in zip(p["start_indices"], p["limit_indices"], st))].copy())
@@ -250,7 +249,7 @@ def _rule(eqn, ins, P: int):
     if name == "rev":
         return _Rows(np.flip(a, axis=tuple(p["dimensions"])).copy())
     if name in ("concatenate", "stack"):
-        arrs = [_as_object(i, P, d) for i, d in zip(ins, dtypes)]
+        arrs = [_as_object(i) for i in ins]
         f = np.concatenate if name == "concatenate" else np.stack
         return _Rows(f(arrs, axis=p["dimension"] if name == "concatenate" else p["axis"]))
     if name == "pad":
@@ -281,15 +280,15 @@ def _rule(eqn, ins, P: int):
                                         list(flat[idx]))
         return _Rows(out)
     if name == "dot_general":
-        return _dot(ins, dtypes, p, out_aval, P)
+        return _dot(ins, p, out_aval, P)
     raise _Unsupported(name)
 
 
-def _dot(ins, dtypes, p, out_aval, P: int):
+def _dot(ins, p, out_aval, P: int):
     (lc, rc), (lb, rb) = p["dimension_numbers"]
     if lb or rb:
         raise _Unsupported("dot_general with batch dimensions")
-    lhs, rhs = (_as_object(i, P, d) for i, d in zip(ins, dtypes))
+    lhs, rhs = (_as_object(i) for i in ins)
     l_free = [i for i in range(lhs.ndim) if i not in lc]
     r_free = [i for i in range(rhs.ndim) if i not in rc]
     L = np.transpose(lhs, l_free + list(lc)).reshape([lhs.shape[i] for i in l_free] + [-1])
