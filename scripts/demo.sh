@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One command: set up .venv and run the demo (solve both examples, play the unicycle game, write figure + JSON).
+# One command: set up .venv and run the demo (solve the examples, play the unicycle game, write figure + JSON).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

@@ -14,6 +14,6 @@ done
 # beyond the paper: Theorem 3 on pursuit–evasion (accurate policies) and importance sampling in Experiment 2
 .venv/bin/saddlepath experiment theorem3-pe --out "$OUT/theorem3-pe" --samples 2000 --runs 200 --batch 100 --resume --no-progress "$@"
 .venv/bin/saddlepath experiment is-exp2 --out "$OUT/is-exp2" --runs 100 --set reference="$OUT/paper-exp2" --set tracking_samples=1000,500,300 --resume --no-progress "$@"
-# risk: η calibrated per target failure probability, predicted against played (pursuit–evasion with its closed loops;
-# the unicycle's 1600 closed-loop runs take about 9 hours here)
-.venv/bin/saddlepath experiment chance-constraint --out "$OUT/chance-constraint" --runs 200 --samples 2000 --batch 50 --set games=pe --set pde_h=0.01 --resume --no-progress "$@"
+# risk: η calibrated per target failure probability, predicted against played (pursuit–evasion with plain
+# decisions at 2000 samples and the PDE; the unicycle with automatic importance sampling at 300 samples)
+.venv/bin/saddlepath experiment chance-constraint --out "$OUT/chance-constraint" --runs 200 --samples 2000 --batch 50 --set pde_h=0.01 --resume --no-progress "$@"

@@ -201,10 +201,11 @@ def test_is_exp2_smoke(tmp_path):
     out = tmp_path / "isx"
     args = ["experiment", "is-exp2", "--out", str(out), "--runs", "2", "--batch", "2", "--no-progress",
             "--set", "T=0.3", "--set", "is_samples=64", "--set", "plain_samples=64", "--set", "tracking_samples=64",
-            "--set", "warmup=0", "--set", "reference=none"]
+            "--set", "warmup=0", "--set", "reference=none", "--set", "auto=32", "--set", "auto_runs=2",
+            "--set", "predicted=false"]
     assert main(args) == 0
     res = json.loads((out / "results.json").read_text())
-    assert set(res["series"]) == {"plain S=64", "importance S=64", "tracking S=64"}
+    assert set(res["series"]) == {"plain S=64", "importance S=64", "tracking S=64", "auto S=32"}
     assert res["tracking"]["proposal"] == "Feedback" and res["tracking"]["fallback"] is False
     assert res["tracking"]["action"] == pytest.approx(res["tracking"]["action_cost"] + res["tracking"]["action_kl"])
     for name in ("ess_along_runs.png", "pfail.png", "trajectories.png"):

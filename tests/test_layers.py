@@ -194,7 +194,7 @@ def test_stream_salts_keep_their_values():
     """The salts are part of the numbers every seed gives: renaming may not change them."""
     assert {s.name: int(s) for s in Stream} == dict(SOLVE=0x501, CLOSED_LOOP_ESTIMATE=0xE57, CLOSED_LOOP_TRUE=0x7E0,
                                                     CALIBRATION=0xCA1, WARM_START_REFINE=0x2EF1,
-                                                    WARM_START_WARMUP=0x3A7B)
+                                                    WARM_START_WARMUP=0x3A7B, AUTO_PILOT=0x4A11, AUTO_REFINE=0x4A12)
     assert {s.name: int(s) for s in UniformStream} == dict(BRIDGE_EXIT=0, RESAMPLE=77)
     assert sp.risk.CALIBRATION_STREAM == Stream.CALIBRATION
 

@@ -7,6 +7,8 @@ the one that the ``proposal`` argument asks for.
 
 from __future__ import annotations
 
+from .auto import AutoImportance, auto_proposal
+from .checks import check_count
 from .estimator import Solution, solve_inputs, solve_plain
 from .game import Game
 from .importance import solve_with_proposal
@@ -25,8 +27,11 @@ def solve(game: Game, x, t: float | None = None, samples: int = 10_000, seed: in
     game: the :class:`~saddlepath.Game`; its λ is computed (and Assumption 1 checked) first.
     x: state of shape ``(n,)`` strictly inside the safe set.
     t: time on the grid ``t0 + k dt`` with ``t0 <= t < T``; ``None`` means ``t0``.
-    samples: number of sample paths.
-    seed: the same seed gives the same result on the same machine (for any device count).
+    samples: number of sample paths, an integer >= 2 (a float with an integral value such as ``1e5``
+        is accepted; ``2.5`` or a ``bool`` is a ``ValueError``: :func:`saddlepath.checks.check_count`).
+    seed: a non-negative integer of any size (every bit enters the key; a negative seed is a
+        ``ValueError``: :func:`saddlepath.random.check_seed`); the same seed gives the same result on
+        the same machine (for any device count).
     options: the engine's settings, a :class:`~saddlepath.EngineOptions` (default
         :data:`~saddlepath.DEFAULT_OPTIONS`; :data:`~saddlepath.PAPER_OPTIONS` reproduces the
         paper's grid exit check).
@@ -36,10 +41,33 @@ def solve(game: Game, x, t: float | None = None, samples: int = 10_000, seed: in
         with it (``ValueError`` otherwise).
     proposal: importance-sampling proposal (see :mod:`saddlepath.importance`: an
         :class:`~saddlepath.importance.OpenLoop` or
-        :class:`~saddlepath.importance.FeedbackProposal`, an array or a callable), or ``None``
-        for the plain estimator.
+        :class:`~saddlepath.importance.FeedbackProposal`, an array or a callable), ``None``
+        for the plain estimator, or ``"auto"`` (or an :class:`~saddlepath.auto.AutoImportance` with
+        your settings): a plain pilot batch first, and where its weights are degenerate the
+        minimum-action tracking proposal planned from ``x``, refined and checked
+        (:mod:`saddlepath.auto`); ``Solution.importance`` says what it chose.
     """
+    samples = check_count("samples", samples, minimum=2)  # solve_inputs checks it too (and the seed)
     x, k0, opts, key = solve_inputs(game, x, t, samples, seed, options, bridge, dtype, compaction)
+    if isinstance(proposal, str) and proposal == "auto":
+        return _solve_auto(game, x, k0, samples, opts, key, seed)
+    if isinstance(proposal, AutoImportance):
+        return _solve_auto(game, x, k0, samples, opts, key, seed, proposal)
     if proposal is None:
-        return solve_plain(game, x, k0, int(samples), opts, key)
-    return solve_with_proposal(game, x, k0, int(samples), opts, key, proposal)
+        return solve_plain(game, x, k0, samples, opts, key)
+    return solve_with_proposal(game, x, k0, samples, opts, key, proposal)
+
+
+def _solve_auto(game: Game, x, k0: int, samples: int, opts: EngineOptions, key, seed: int,
+                settings: AutoImportance | None = None) -> Solution:
+    """``proposal="auto"``: the automatic proposal (:func:`saddlepath.auto.auto_proposal`), then the estimate
+    with it (or the plain estimate where it chose plain); ``Solution.importance`` records the choice."""
+    plan = auto_proposal(game, x, k0, opts=opts, seed=seed, settings=settings)
+    if plan.proposal is None:
+        sol = solve_plain(game, x, k0, samples, opts, key)
+    else:
+        sol = solve_with_proposal(game, x, k0, samples, opts, key, plan.proposal)
+    sol.warnings[:0] = plan.warnings
+    sol.importance = plan.describe()
+    sol.seconds += plan.seconds
+    return sol

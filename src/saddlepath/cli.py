@@ -18,8 +18,10 @@ import sys
 from pathlib import Path
 
 from . import examples
+from . import random as sprandom
 from .action import tracking_proposal
 from .api import solve
+from .auto import AutoImportance
 from .closed_loop import DEFAULT_DEFENSIVE, simulate
 from .importance import WarmStart
 from .risk import calibrate_eta
@@ -43,6 +45,18 @@ def _value(text: str):
         return float(text)
     except ValueError:
         return text
+
+
+def _seed(text: str) -> int:
+    """``--seed``: a non-negative integer of any size (:func:`saddlepath.random.check_seed`)."""
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    try:
+        return sprandom.check_seed(seed)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _overrides(items: list[str] | None) -> dict:
@@ -70,6 +84,10 @@ def _importance(args, game=None, x=None):
         if args.defensive is not None or args.warmup:
             raise SystemExit("--defensive and --warmup need --importance or --tracking")
         return False
+    if args.importance == "auto":
+        if args.warmup:
+            raise SystemExit("--warmup applies to --importance warm, not to --importance auto")
+        return AutoImportance() if args.defensive is None else AutoImportance(defensive=args.defensive)
     return WarmStart(defensive=defensive, warmup=args.warmup)
 
 
@@ -95,7 +113,8 @@ def _add_common(p):
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override an example parameter, e.g. --set gamma2=7 --set eta=1 (repeatable)")
     p.add_argument("--samples", type=int, default=None, help="sample paths per decision (default 10000)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same result")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="random seed, a non-negative integer of any size; the same seed gives the same result")
     p.add_argument("--no-bridge", action="store_true",
                    help="plain grid exit check (as in the paper) instead of the Brownian-bridge correction")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -111,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x", type=float, nargs="+", default=None, help="state (default: the example's start state)")
     p.add_argument("--t", type=float, default=None, help="time on the grid t0 + k*dt (default t0)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="floating-point precision")
+    p.add_argument("--importance", choices=("auto",), default=None,
+                   help="'auto': importance sampling with a proposal planned from x where plain weights are "
+                        "degenerate (saddlepath.auto)")
     _add_common(p)
 
     p = sub.add_parser("simulate", help="play the game in closed loop and report the failure probability",
@@ -120,7 +142,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=100, help="number of closed-loop runs (default 100)")
     p.add_argument("--agent", default="saddle", choices=("saddle", "unaware", "none"), help="agent policy")
     p.add_argument("--adversary", default="saddle", choices=("saddle", "none"), help="adversary policy")
-    p.add_argument("--importance", action="store_true", help="warm-started importance sampling for the decisions")
+    p.add_argument("--importance", nargs="?", const="warm", default=None, choices=("warm", "auto"),
+                   help="importance sampling for the decisions: 'auto' plans a proposal from the start state "
+                        "(plain sampling where plain weights are fine; saddlepath.auto); no value or 'warm': "
+                        "warm-started open-loop proposals")
     p.add_argument("--defensive", type=float, default=None,
                    help="with --importance or --tracking: share of the paths drawn from the plain law (default 0.1)")
     p.add_argument("--warmup", type=int, default=0,
@@ -186,17 +211,17 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"unknown experiment {args.name!r}; choose one of {sorted(EXPERIMENTS)}")
         if args.ray_cpus_per_task < 1:
             raise SystemExit(f"--ray-cpus-per-task must be a positive integer, got {args.ray_cpus_per_task}")
+        for name in ("runs", "samples", "batch"):
+            v = getattr(args, name)
+            if v is not None and v < 1:
+                raise SystemExit(f"--{name} must be a positive integer, got {v}")
         try:
             s = Settings(out=args.out, runs=args.runs, samples=args.samples, seed=args.seed, resume=args.resume,
                          progress=not args.no_progress, bridge=not args.no_bridge, overrides=overrides,
                          batch=args.batch, report_only=args.report_only, ray=args.ray,
                          ray_cpus_per_task=args.ray_cpus_per_task)
-        except ImportError as e:  # --ray without the extra
+        except (ImportError, ValueError) as e:  # --ray without the extra; a count Settings refuses
             raise SystemExit(f"saddlepath: error: {e}") from None
-        for name in ("runs", "samples", "batch"):
-            v = getattr(args, name)
-            if v is not None and v < 1:
-                raise SystemExit(f"--{name} must be a positive integer, got {v}")
         try:
             res = run_experiment(args.name, s)
         except (ValueError, TypeError, FloatingPointError) as e:
@@ -228,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "calibrate":
             return _calibrate(args, game, x, 100_000 if args.samples is None else samples)
         if args.command == "solve":
-            sol = solve(game, x, t=args.t, samples=samples, seed=args.seed, bridge=not args.no_bridge, dtype=args.dtype)
+            sol = solve(game, x, t=args.t, samples=samples, seed=args.seed, bridge=not args.no_bridge, dtype=args.dtype,
+                        proposal=args.importance)
             print(json.dumps(sol.to_dict(), indent=2) if args.json else sol)
             return 0
         ro = simulate(game, x, runs=args.runs, samples=samples, seed=args.seed, agent=args.agent,

@@ -13,7 +13,9 @@ which re-forms the same batches of run indices, resumes exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -23,6 +25,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from . import random as sprandom
+from .auto import AutoImportance, auto_proposal
+from .checks import check_count
 from .estimator import check_state, engine_options, get_estimator
 from .game import Game
 from .importance import Proposal, WarmStart, degenerate_runs, plain_fallback
@@ -190,7 +194,11 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         (with ``options``, a shortcut that disagrees with it is a ``ValueError``).
     batch: runs advanced together per compiled step (default: all, capped so
         that ``batch × samples <= 2·10⁶`` paths).
-    importance: warm-started importance sampling (:mod:`saddlepath.importance`): ``True`` for the
+    importance: ``"auto"`` (or a :class:`~saddlepath.auto.AutoImportance`): the proposal
+        :func:`saddlepath.auto.auto_proposal` plans once from ``x0`` (for the unaware agent, in its
+        single-agent game), or the plain estimator where plain weights are not degenerate, where
+        planning fails (with a ``RuntimeWarning``) or where the plan is no better; what it chose is in
+        ``extra["auto"]``.  Or warm-started importance sampling (:mod:`saddlepath.importance`): ``True`` for the
         default :class:`~saddlepath.importance.WarmStart` (step 0.5, defensive share
         :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings; or one fixed
         :class:`~saddlepath.importance.Proposal` used at every decision of every run (a
@@ -210,16 +218,18 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
     adversary = as_policy(adversary, "adversary")
     if not game.has_adversary and adversary != Zero():  # nobody to play v: no adversary energy either
         adversary = Zero()
-    if int(runs) < 1 or int(samples) < 2:
-        raise ValueError(f"need runs >= 1 and samples >= 2, got runs={runs}, samples={samples}")
+    runs, samples = check_count("runs", runs), check_count("samples", samples, minimum=2)
+    seed = sprandom.check_seed(seed)
     skip = set(int(r) for r in skip)
     todo = [r for r in range(int(runs)) if r not in skip]
     if batch is None:
         batch = max(1, min(int(runs), 2_000_000 // int(samples)))
-    if int(batch) < 1:
-        raise ValueError(f"batch must be at least 1, got {batch}")
+    batch = check_count("batch", batch)
     parts = []
     t_all = time.perf_counter()
+    auto = None
+    if isinstance(importance, AutoImportance):
+        importance, auto = _auto_proposal(game, x0, opts, seed, agent, importance) if todo else (None, None)
     bar = _progress(progress, total=len(todo) * game.steps, desc=f"{game.name}: {len(todo)} runs")
     # fixed blocks of run indices, whatever was skipped: a resumed experiment simulates every
     # run in the same batch (same shapes, same positions) as an uninterrupted one
@@ -240,6 +250,8 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
     out.seconds = time.perf_counter() - t_all
     out.extra = dict(compile_seconds=float(sum(p.extra.get("compile_seconds", 0.0) for p in parts)),
                      importance=importance is not None)
+    if auto is not None:
+        out.extra["auto"] = auto.describe()
     if any(p.extra.get("fallbacks") is not None for p in parts):
         out.extra["fallbacks"] = [f for p in parts for f in (p.extra.get("fallbacks") or [0] * p.runs)]
     return out
@@ -269,16 +281,30 @@ DEFAULT_DEFENSIVE = 0.1
 
 
 def warm_start_of(importance):
-    """``None`` (plain estimator), or the :class:`~saddlepath.importance.WarmStart` (or fixed
-    :class:`~saddlepath.importance.Proposal`) that ``importance`` asks for."""
+    """``None`` (plain estimator), or the :class:`~saddlepath.importance.WarmStart`, fixed
+    :class:`~saddlepath.importance.Proposal` or :class:`~saddlepath.auto.AutoImportance` that
+    ``importance`` asks for."""
     if importance is None or importance is False:
         return None
     if importance is True:
         return WarmStart(defensive=DEFAULT_DEFENSIVE)
-    if isinstance(importance, WarmStart | Proposal):
+    if isinstance(importance, str) and importance == "auto":
+        return AutoImportance()
+    if isinstance(importance, WarmStart | Proposal | AutoImportance):
         return importance
-    raise TypeError("importance must be a bool, a saddlepath.importance.WarmStart or a fixed Proposal, "
-                    f"got {type(importance).__name__}")
+    raise TypeError("importance must be a bool, \"auto\", a saddlepath.importance.WarmStart or a fixed Proposal, "
+                    f"got {importance!r}")
+
+
+def _auto_proposal(game: Game, x0, opts: EngineOptions, seed: int, agent: Policy, settings: AutoImportance):
+    """``importance="auto"``: the proposal planned once from the start (for the unaware agent, in its own
+    single-agent game, whose weights its decisions read), used without fallback at every decision."""
+    plan_game = game.without_adversary() if agent.ess_key == "ess_unaware" else game
+    plan = auto_proposal(plan_game, x0, 0, opts=opts, seed=seed, settings=settings)
+    for note in plan.warnings:
+        warnings.warn(note, RuntimeWarning, stacklevel=3)
+    prop = None if plan.proposal is None else dataclasses.replace(plan.proposal, fallback=False)
+    return prop, plan
 
 
 def _estimator_kwargs(agent: Policy, adversary: Policy) -> dict:
@@ -439,8 +465,8 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
     t_start = time.perf_counter()
     first_step = 0.0
     for step in range(steps):
-        key_est = sprandom.derive_key(seed, sprandom.Stream.CLOSED_LOOP_ESTIMATE, step)
-        key_true = sprandom.derive_key(seed, sprandom.Stream.CLOSED_LOOP_TRUE, step)
+        key_est = sprandom.seed_key(seed, sprandom.Stream.CLOSED_LOOP_ESTIMATE, step)
+        key_true = sprandom.seed_key(seed, sprandom.Stream.CLOSED_LOOP_TRUE, step)
         t_step = time.perf_counter()
         res = decide(x_j, step, ids_j, alive_j, key_est)
         out = advance(x_j, alive_j, jnp.int32(step), ids_j, jnp.uint32(key_true), res)

@@ -1,8 +1,8 @@
-"""The demo: solve both paper examples at their start states, then play the
-unicycle game (aware vs unaware agent against the saddle-point adversary) and
-write the figure and ``results.json``.
+"""The demo: solve the registered examples at their start states, then play the
+unicycle game (aware vs unaware agent against the saddle-point adversary, and the
+aware agent with automatic importance sampling) and write the figure and ``results.json``.
 
-    python -m saddlepath.demo [--out results/demo] [--runs 20] [--samples 2000]
+    python -m saddlepath.demo [--out results/demo] [--runs 20] [--samples 2000] [--auto-samples 1000]
 """
 
 from __future__ import annotations
@@ -18,6 +18,11 @@ from . import examples, plotting
 from .closed_loop import simulate
 from .estimator import solve
 from .experiments.common import jsonable
+from .random import check_seed
+
+
+def _seed(text: str) -> int:
+    return check_seed(int(text))
 
 
 def main(argv=None) -> int:
@@ -25,7 +30,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("results/demo"))
     ap.add_argument("--runs", type=int, default=20, help="closed-loop runs per agent (paper: 100)")
     ap.add_argument("--samples", type=int, default=2000, help="samples per decision (paper: 10000)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--auto-samples", type=int, default=1000,
+                    help="samples per decision of the aware agent with importance='auto' (0: skip it)")
+    ap.add_argument("--seed", type=_seed, default=0, help="a non-negative integer")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     res: dict = dict(solve={}, closed_loop={})
@@ -46,13 +53,19 @@ def main(argv=None) -> int:
     game = examples.unicycle(gamma2=3.0, eta=1.0)
     x0 = examples.get("unicycle").start
     print(f"\n== unicycle, gamma^2=3, eta=1: {a.runs} runs per agent, {a.samples} samples per decision ==")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-    for ax, agent, title in zip(axes, ("saddle", "unaware"), ("agent aware of the adversary", "unaware agent")):
-        ro = simulate(game, x0, runs=a.runs, samples=a.samples, seed=a.seed, agent=agent, adversary="saddle")
+    series = [("saddle", "saddle", a.samples, False, "agent aware of the adversary"),
+              ("unaware", "unaware", a.samples, False, "unaware agent")]
+    if a.auto_samples:
+        series.append(("saddle_auto", "saddle", a.auto_samples, "auto", "aware agent, importance='auto'"))
+    fig, axes = plt.subplots(1, len(series), figsize=(5 * len(series), 5))
+    for ax, (key, agent, samples, importance, title) in zip(axes, series):
+        ro = simulate(game, x0, runs=a.runs, samples=samples, seed=a.seed, agent=agent, adversary="saddle",
+                      importance=importance)
         lo, hi = ro.ci
-        print(f"  {agent:8s} P_fail = {ro.failure_probability:.2f}  95% CI [{lo:.2f}, {hi:.2f}]   ({ro.seconds:.0f} s)")
-        res["closed_loop"][agent] = ro.summary()
-        plotting.plot_unicycle_runs(ax, ro, title=f"{title} ({a.samples} samples/decision)")
+        print(f"  {key:11s} P_fail = {ro.failure_probability:.2f}  95% CI [{lo:.2f}, {hi:.2f}]   "
+              f"({samples} samples, {ro.seconds:.0f} s)")
+        res["closed_loop"][key] = ro.summary()
+        plotting.plot_unicycle_runs(ax, ro, title=f"{title} ({samples} samples/decision)")
     res["figure"] = plotting.save(fig, a.out / "demo_unicycle.png")
     (a.out / "results.json").write_text(json.dumps(jsonable(res), indent=2))
     print(f"\nwrote {a.out / 'results.json'} and {res['figure']}")

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import random as sprandom
+from .checks import check_count
 from .game import Game
 from .rollout import EngineOptions, batch_limit, build_rollout, compiler_options, device_count, dtype_of, padded_paths, placement
 from .weights import (
@@ -91,6 +92,8 @@ class Solution:
     degenerate: bool = False
     warnings: list[str] = field(default_factory=list)
     seconds: float = float("nan")  #: wall time of the call
+    #: what ``proposal="auto"`` chose (method, pilot and proposal ESS shares, planning seconds); else None
+    importance: dict | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -391,13 +394,14 @@ def solve_inputs(game: Game, x, t: float | None, samples: int, seed: int, option
                  bridge: bool | None = None, dtype: str | None = None,
                  compaction: bool | None = None) -> tuple[np.ndarray, int, EngineOptions, np.uint32]:
     """The checked inputs of a solve: ``(x, k0, opts, key)`` (``key``: the :data:`~saddlepath.random.Stream.SOLVE`
-    key of ``seed``)."""
-    if int(samples) < 2:
-        raise ValueError(f"samples must be at least 2, got {samples}")
+    key of ``seed``; ``samples`` and ``seed`` are checked by :func:`~saddlepath.checks.check_count` and
+    :func:`~saddlepath.random.check_seed`)."""
+    check_count("samples", samples, minimum=2)
+    sprandom.check_seed(seed)
     x = check_state(game, x)
     k0 = time_index(game, t)
     opts = engine_options(options, bridge=bridge, dtype=dtype, compaction=compaction)
-    return x, k0, opts, sprandom.derive_key(seed, sprandom.Stream.SOLVE)
+    return x, k0, opts, sprandom.seed_key(seed, sprandom.Stream.SOLVE)
 
 
 def solve_plain(game: Game, x: np.ndarray, k0: int, samples: int, opts: EngineOptions, key) -> Solution:

@@ -46,6 +46,8 @@ class Stream(IntEnum):
     CALIBRATION = 0xCA1  #: the batch ``calibrate_eta`` reweights in η
     WARM_START_REFINE = 0x2EF1  #: a warm start's refinement iterations (with the iteration)
     WARM_START_WARMUP = 0x3A7B  #: a warm start's warm-up iterations (with the iteration)
+    AUTO_PILOT = 0x4A11  #: the plain pilot batch of ``proposal="auto"``
+    AUTO_REFINE = 0x4A12  #: the refinement iterations of ``proposal="auto"`` (with the iteration)
 
 
 class UniformStream(IntEnum):
@@ -64,12 +66,62 @@ def mix32(x):
     return x ^ (x >> 16)
 
 
+#: seeds below this give the same numbers as every earlier version (they fold in as one word)
+SEED_WORD = 2**32
+
+
+def check_seed(seed) -> int:
+    """``seed`` as a Python ``int``, or a ``ValueError`` naming the supported range.
+
+    A seed is a non-negative integer (``int`` or a numpy integer; not a ``bool``, not a float),
+    of any size: :func:`seed_key` folds all of its bits into the key.  Negative seeds are refused
+    rather than wrapped (``-1`` would otherwise give the numbers of ``2**32 - 1``)."""
+    if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer):
+        raise ValueError(f"seed must be a non-negative integer (0 <= seed; any size), got {seed!r} "
+                         f"of type {type(seed).__name__}")
+    seed = int(seed)
+    if seed < 0:
+        raise ValueError(f"seed must be a non-negative integer (0 <= seed; any size), got {seed}")
+    return seed
+
+
+def seed_words(seed) -> tuple[int, ...]:
+    """The 32-bit words of a seed (checked by :func:`check_seed`), least significant first, as
+    few as hold it: one word for ``0 <= seed < 2**32``, and a last word that is never zero."""
+    seed = check_seed(seed)
+    words = [seed & 0xFFFFFFFF]
+    seed >>= 32
+    while seed:
+        words.append(seed & 0xFFFFFFFF)
+        seed >>= 32
+    return tuple(words)
+
+
+def seed_key(seed, stream: int, *words: int) -> np.uint32:
+    """The key of ``seed`` for one purpose (a :class:`Stream` and its further words, e.g. a step):
+    the one place where a seed becomes a key.
+
+    ``derive_key(seed, stream, *words)`` for ``0 <= seed < 2**32`` (the numbers of earlier
+    versions, bit for bit); a larger seed appends its higher 32-bit words after ``words``, so every
+    bit of it enters the key (two seeds ``2**32`` apart differ).  The salt stays in the second
+    place for every seed, and the higher words, as few as hold the seed, come after the purpose's
+    fixed number of words: different seeds give different word sequences (the keys themselves,
+    32 bits, coincide with probability 2⁻³², as for any two seeds)."""
+    low, *high = seed_words(seed)
+    return derive_key(low, stream, *words, *high)
+
+
 def derive_key(*words: int) -> np.uint32:
-    """Fold integers (seed, run, decision, purpose …) into one 32-bit key, on the host."""
+    """Fold integers (seed word, run, decision, purpose …), each in ``[0, 2**32)``, into one 32-bit
+    key, on the host; a word outside that range is a ``ValueError`` (a seed goes through
+    :func:`seed_key`, which splits it into words)."""
     h = np.uint32(0x243F6A88)
     with np.errstate(over="ignore"):
         for w in words:
-            w = np.uint32(int(w) & 0xFFFFFFFF)
+            w = int(w)
+            if not 0 <= w < SEED_WORD:
+                raise ValueError(f"derive_key: each word must be in [0, 2**32), got {w} (pass seeds to seed_key)")
+            w = np.uint32(w)
             h = _mix32_np(h ^ _mix32_np(w + _GOLDEN))
     return h
 

@@ -25,6 +25,7 @@ from scipy.special import logsumexp
 
 from . import random as sprandom
 from .api import solve
+from .checks import check_count
 from .estimator import Solution, get_estimator, solve_inputs
 from .game import Game
 from .importance import as_proposal, check_feedback
@@ -58,7 +59,7 @@ class EtaCurve:
         p = np.exp(lw - logsumexp(lw))
         prob = float(np.sum(p * self.exited))
         se = float(np.sqrt(np.sum(p * p * (self.exited - prob) ** 2)))
-        return prob, se, float(1.0 / np.sum(p * p))
+        return prob, se, float(min(1.0 / np.sum(p * p), p.size))  # rounding never lifts the ESS above the paths
 
     @property
     def limit_at_zero(self) -> float:
@@ -78,7 +79,7 @@ def failure_curve(game: Game, x, t: float | None = None, samples: int = 100_000,
     ``proposal`` is an importance-sampling proposal (:mod:`saddlepath.importance`); its likelihood
     ratio is part of every path's weight."""
     x, k0, opts, _ = solve_inputs(game, x, t, samples, seed, options)  # solve's checks; the key is our own
-    key = sprandom.derive_key(seed, CALIBRATION_STREAM)
+    key = sprandom.seed_key(seed, CALIBRATION_STREAM)
     args = (jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key)
     if proposal is None:
         est = get_estimator(game, 1, int(samples), opts, per_path=True)
@@ -180,6 +181,10 @@ def calibrate_eta(game: Game, x, target: float, t: float | None = None, samples:
     the weight; use more samples or a proposal).
     """
     target = _check_target(target)
+    samples = check_count("samples", samples, minimum=2)
+    seed = sprandom.check_seed(seed)
+    if confirm_samples is not None:
+        confirm_samples = check_count("confirm_samples", confirm_samples, minimum=2)
     t_start = time.perf_counter()
     curve = failure_curve(game, x, t, samples, seed, proposal=proposal, options=options)
     p0 = curve.limit_at_zero

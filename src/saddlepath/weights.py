@@ -34,15 +34,25 @@ def weighted_stats(logw, eps0, valid):
     """Self-normalised statistics of one run's weights (all in log space).
 
     ``logw (S,)``, ``eps0 (S, noise_dim)``, ``valid (S,)`` → log ξ, relative stderr of ξ,
-    ESS, weighted mean m of ε⁰ and its covariance."""
+    ESS, weighted mean m of ε⁰ and its covariance.
+
+    The spread of the weights is computed centred: with ``q_i = w_i/w̄ − 1 = expm1(ℓ_i − log ξ)``
+    over the ``N`` valid paths, ``v = Σ (q_i − q̄)² / (N (1 + q̄)²)`` is ``N Σp² − 1`` (the squared
+    coefficient of variation of the weights), so the relative stderr ``√(v/(N − 1))`` and the
+    ESS ``(Σw)²/Σw² = N/(1 + v)`` survive nearly uniform weights (``N Σp² − 1`` itself cancels
+    to zero in float32 when the weights differ by less than about 10⁻³), and the ESS never
+    exceeds ``N``."""
     n_valid = jnp.sum(valid)
     logw = jnp.where(valid, logw, -jnp.inf)
     lse = jax.nn.logsumexp(logw)
     p = jnp.exp(logw - lse)  # normalised weights
-    sum_p2 = jnp.sum(p * p)
-    ess = 1.0 / sum_p2
-    log_xi = lse - jnp.log(n_valid.astype(logw.dtype))
-    rel_se = jnp.sqrt(jnp.maximum(n_valid * sum_p2 - 1.0, 0.0) / jnp.maximum(n_valid - 1.0, 1.0))
+    n = n_valid.astype(logw.dtype)
+    log_xi = lse - jnp.log(n)
+    q = jnp.where(valid, jnp.expm1(jnp.where(valid, logw, log_xi) - log_xi), 0.0)  # w_i / mean(w) − 1
+    q_mean = jnp.sum(q) / n  # 0 up to the rounding of log ξ, which centring removes
+    v = jnp.sum(jnp.where(valid, (q - q_mean) ** 2, 0.0)) / (n * (1.0 + q_mean) ** 2)
+    ess = n / (1.0 + v)
+    rel_se = jnp.sqrt(v / jnp.maximum(n - 1.0, 1.0))
     m = p @ eps0
     d = eps0 - m
     cov = (d * (p * p)[:, None]).T @ d

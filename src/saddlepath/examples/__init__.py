@@ -13,13 +13,15 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..game import Game
+from .double_integrator import double_integrator
+from .double_integrator import plot_runs as _plot_double_integrator
 from .pursuit_evasion import plot_runs as _plot_pursuit_evasion
 from .pursuit_evasion import pursuit_evasion
 from .unicycle import UNICYCLE_OBSTACLES, UNICYCLE_OUTER, unicycle
 from .unicycle import plot_runs as _plot_unicycle
 
 __all__ = ["Example", "register", "unregister", "get", "names", "canonical_name", "REGISTRY", "EXAMPLES", "START",
-           "unicycle", "pursuit_evasion", "UNICYCLE_OBSTACLES", "UNICYCLE_OUTER"]
+           "unicycle", "pursuit_evasion", "double_integrator", "UNICYCLE_OBSTACLES", "UNICYCLE_OUTER"]
 
 
 @dataclass(frozen=True)
@@ -100,3 +102,4 @@ START: Mapping[str, tuple[float, ...]] = _FieldView("start")
 
 register(Example("unicycle", unicycle, start=(-0.4, -0.4, 0.0, 0.0), plot=_plot_unicycle))
 register(Example("pursuit-evasion", pursuit_evasion, start=(0.3, 0.3), plot=_plot_pursuit_evasion))
+register(Example("double-integrator", double_integrator, start=(0.3, 0.3, 0.0, 0.0), plot=_plot_double_integrator))

@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from .. import examples, plotting
+from ..auto import AutoImportance
 from ..risk import calibrate_eta
 from .common import Settings, provenance, series_summary, write_results
 from .pde_validation import saddle_failure_pair
@@ -18,6 +19,9 @@ from .predicted import tracking
 from .store import RunStore, run_series
 
 TARGETS = (0.05, 0.1, 0.2, 0.3)
+#: paths of each case's calibration batch (``--set calibration_samples=N`` sets all): the unicycle's
+#: importance-sampled weights need more paths for the same standard error at the root
+CALIBRATION_SAMPLES = {"pe": 200_000, "unicycle-g2": 500_000, "unicycle-g7": 500_000}
 
 #: the games of the experiment: name → (factory, its parameters, start state)
 CASES = {
@@ -59,38 +63,64 @@ def _calibrations(s: Settings, case: str, game, x0, targets, samples: int) -> di
     return out
 
 
-def _pde(game, x0, h: float) -> dict:
+def _pde(s: Settings, case: str, game, x0, h: float) -> dict:
     """P_fail under the exact saddle point from the PDE at spacings h and 2h; the first-order
     Richardson extrapolation ``2 p_h − p_2h`` (the scheme converges at first order in h, see the docs),
-    with the size of its correction as the error estimate."""
-    t0 = time.perf_counter()
-    p, p2 = saddle_failure_pair(game, x0, h=h)
-    return dict(h=h, fine=p, coarse=p2, extrapolated=2 * p - p2, error=abs(p - p2), seconds=time.perf_counter() - t0)
+    with the size of its correction as the error estimate.  Cached per ``(η, h)`` in
+    ``pde-<case>.json`` (deterministic, and minutes per η at h = 0.01)."""
+    path = s.out / f"pde-{case}.json"
+    cached = json.loads(path.read_text()) if path.exists() and (s.resume or s.report_only) else {}
+    key = f"eta={float(game.eta)!r},h={float(h)!r}"
+    if key not in cached:
+        t0 = time.perf_counter()
+        p, p2 = saddle_failure_pair(game, x0, h=h)
+        cached[key] = dict(h=h, fine=p, coarse=p2, extrapolated=2 * p - p2, error=abs(p - p2),
+                           seconds=time.perf_counter() - t0)
+        path.write_text(json.dumps(cached, indent=1))
+    return cached[key]
+
+
+def _closed_loop_settings(s: Settings, case: str, samples: int) -> tuple[int, object]:
+    """``(samples per decision, importance)`` of a case's closed loops: the experiment's samples and plain
+    sampling on pursuit–evasion; on the unicycle, whose plain decisions rest on a few paths,
+    ``--set unicycle_samples=`` (default 300) with ``--set unicycle_importance=`` (default ``auto``:
+    :mod:`saddlepath.auto`; ``plain`` for the plain estimator)."""
+    if not case.startswith("unicycle"):
+        return samples, False
+    over = s.overrides or {}
+    mode = str(over.get("unicycle_importance", "auto")).lower()
+    if mode not in ("auto", "plain"):
+        raise ValueError(f"--set unicycle_importance must be auto or plain, got {mode!r}")
+    return int(over.get("unicycle_samples", 300)), AutoImportance() if mode == "auto" else False
 
 
 def _case(s: Settings, store: RunStore, case: str, targets, runs: int, samples: int) -> dict:
     factory, params, x0 = CASES[case]
     game = factory(**params)
-    calib_samples = int((s.overrides or {}).get("calibration_samples", 200_000))
+    calib_samples = int((s.overrides or {}).get("calibration_samples", CALIBRATION_SAMPLES[case]))
     cals = _calibrations(s, case, game, x0, targets, calib_samples)
     closed_loop = bool((s.overrides or {}).get("closed_loop", True))
     with_pde = case == "pe" and bool((s.overrides or {}).get("pde", True))
     rows = []
+    cl_samples, importance = _closed_loop_settings(s, case, samples)
     for target in targets:
         cal = cals[f"{target:g}"]
         g = game.replace(eta=cal["eta"])
         row = dict(cal)
-        if closed_loop:
-            ro = run_series(store, f"{case}:target={target:g}", g, x0, runs=runs, samples=samples, seed=s.seed,
-                            bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only)
+        series = f"{case}:target={target:g}"
+        if closed_loop and not (s.report_only and not store.done(series)):  # a report leaves out series not begun
+            ro = run_series(store, series, g, x0, runs=runs, samples=cl_samples, seed=s.seed,
+                            bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only,
+                            importance=importance, thin=bool(importance))
             summ = series_summary(ro)
             lo, hi = ro.ci
             row.update(closed_loop=dict(failure_probability=ro.failure_probability, ci=[lo, hi], runs=ro.runs,
-                                        samples=samples, seconds_per_run=summ["seconds_per_run"],
-                                        median_ess=summ["median_ess"]),
+                                        samples=cl_samples, seconds_per_run=summ["seconds_per_run"],
+                                        median_ess=summ["median_ess"], importance="auto" if importance else None),
                        target_in_ci=bool(lo <= target <= hi))
+            row["predicted_in_ci"] = bool(lo <= cal["failure_probability"] <= hi)
         if with_pde:
-            pde = _pde(g, x0, float((s.overrides or {}).get("pde_h", 0.02)))
+            pde = _pde(s, case, g, x0, float((s.overrides or {}).get("pde_h", 0.02)))
             row["pde"] = pde
             row["pde_minus_target"] = pde["extrapolated"] - target
         rows.append(row)
@@ -106,11 +136,13 @@ def _figure(res: dict, s: Settings) -> str:
         ax.plot([0, 0.35], [0, 0.35], color="0.6", lw=1, label="target")
         ax.errorbar(tg, [r["failure_probability"] for r in rows], yerr=[2 * r["failure_probability_stderr"] for r in rows],
                     fmt="o", color="red", ms=4, label="predicted P*_fail at η (fresh solve, ±2 SE)")
-        if all("closed_loop" in r for r in rows):
-            p = np.array([r["closed_loop"]["failure_probability"] for r in rows])
-            lo, hi = (np.array([r["closed_loop"]["ci"][i] for r in rows]) for i in (0, 1))
-            ax.errorbar(tg + 0.004, p, yerr=[p - lo, hi - p], fmt="s", color=plotting.FAILED, ms=4,
-                        label=f"closed loop, {rows[0]['closed_loop']['runs']} runs (95% Wilson)")
+        played = [r for r in rows if "closed_loop" in r]
+        if played:
+            p = np.array([r["closed_loop"]["failure_probability"] for r in played])
+            lo, hi = (np.array([r["closed_loop"]["ci"][i] for r in played]) for i in (0, 1))
+            ax.errorbar(np.array([r["target"] for r in played]) + 0.004, p, yerr=[p - lo, hi - p], fmt="s",
+                        color=plotting.FAILED, ms=4, label=f"closed loop, {played[0]['closed_loop']['runs']} runs "
+                                                           f"(95% Wilson; {played[0]['closed_loop']['samples']} samples)")
         if all("pde" in r for r in rows):
             ax.plot(tg - 0.004, [r["pde"]["extrapolated"] for r in rows], "k^", ms=5, label="PDE, exact saddle point")
         ax.set_xlabel("target P_fail")

@@ -12,6 +12,8 @@ import jax
 import numpy as np
 
 from .. import __version__, plotting
+from .. import random as sprandom
+from ..checks import check_count
 from .ray_runner import RayOptions, require_ray
 
 
@@ -35,6 +37,14 @@ class Settings:
     ray_cpus_per_task: int = 1  #: CPUs (and JAX host devices) of each Ray task
 
     def __post_init__(self):
+        # counts and the seed are checked here, before any work (not truncated or wrapped later)
+        if self.runs is not None:
+            self.runs = check_count("runs", self.runs)
+        if self.samples is not None:
+            self.samples = check_count("samples", self.samples, minimum=2)
+        self.batch = check_count("batch", self.batch)
+        self.ray_cpus_per_task = check_count("ray_cpus_per_task", self.ray_cpus_per_task)
+        self.seed = sprandom.check_seed(self.seed)
         if self.ray is not None:
             require_ray()  # fail now, not after the first series' other work
 

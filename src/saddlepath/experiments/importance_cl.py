@@ -16,12 +16,15 @@ Series (γ² = 3, η = 1, agent u*, adversary v*, seed as given):
   fallback), with ``tracking_samples`` paths per decision (batches of ``--batch`` runs);
 * ``plain S=…``: the plain estimator at ``plain_samples`` paths per decision (the
   same budget without importance sampling);
+* ``auto S=…``: automatic importance sampling (:mod:`saddlepath.auto`, planned once from the start
+  state) at 10³ and 300 paths per decision (:mod:`saddlepath.experiments.auto_series`);
 * the reference: the plain estimator at 10⁴ paths, read from the ``exp2_aware``
   series of a ``paper-exp2`` output folder (``reference``) when it is there, so
   those long runs are not repeated.
 
 ``results.json`` holds every series' P_fail with its 95 % Wilson interval, wall
-seconds per run and the ESS along the runs; ``ess_along_runs.png`` plots the
+seconds per run, the ESS along the runs and the saddle point's predicted P*_fail from the start
+(``predicted.json``; ``--set predicted=false`` skips it); ``ess_along_runs.png`` plots the
 median ESS per decision as a share of the samples, ``pfail.png`` the P_fail and
 ``trajectories.png`` the runs of the plain 10⁴ and the tracking series (with the
 minimum-action path).
@@ -29,6 +32,7 @@ minimum-action path).
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -38,12 +42,19 @@ from .. import plotting
 from ..action import minimum_action, tracking_proposal
 from ..closed_loop import DEFAULT_DEFENSIVE, Rollouts
 from ..importance import WarmStart
+from .auto_series import OWN_KEYS as AUTO_KEYS
+from .auto_series import auto_labels, run_auto_series
 from .common import Settings, provenance, save_figure, series_summary, write_results
 from .paper import UNICYCLE_X0, unicycle_game
+from .predicted import cached_prediction, compare
 from .store import RunStore, run_series
 
 _OWN = ("is_samples", "plain_samples", "defensive", "reference", "warmup", "warmup_samples", "tracking_samples",
-        "stiffness", "clearance")
+        "stiffness", "clearance", "predicted", *AUTO_KEYS)
+
+
+def _reference_store(path: Path | None) -> RunStore | None:
+    return RunStore(Path(path), True) if path is not None and RunStore.exists_in(Path(path)) else None
 
 
 def _reference(path: Path | None, runs: int) -> Rollouts | None:
@@ -78,6 +89,8 @@ def is_exp2(s: Settings) -> dict:
     stiffness = float(own.get("stiffness", 100.0))
     clearance = float(own.get("clearance", 0.01))
     series: dict[str, Rollouts] = {}
+    # the saddle point's own P*_fail from the start (one large solve, cached; --set predicted=false skips it)
+    pred = cached_prediction(s.out, game, UNICYCLE_X0) if bool(own.get("predicted", True)) else None
     for S in plain_samples:
         series[f"plain S={S}"] = run_series(store, f"plain S={S}", game, UNICYCLE_X0, runs=runs, samples=S, seed=s.seed,
                                             bridge=s.bridge, progress=s.progress, batch=max(s.batch, 100),
@@ -96,6 +109,13 @@ def is_exp2(s: Settings) -> dict:
                                                seed=s.seed, bridge=s.bridge, progress=s.progress,
                                                batch=s.batch, importance=tracking,
                                                report_only=s.report_only)
+    ref_store = _reference_store(Path(ref_dir) if ref_dir else None)
+    if ref_store is not None and all(ref_store.done(f"exp2_aware {k}") for k in auto_labels(s)):
+        # paper-exp2's aware auto series are these very runs (same game, start, seed and settings): read them
+        series.update(run_auto_series(replace(s, report_only=True, out=Path(ref_dir)), ref_store, "exp2_aware",
+                                      unicycle_game(Settings(out=Path(ref_dir)), gamma2=3.0, eta=1.0), UNICYCLE_X0))
+    else:
+        series.update(run_auto_series(s, store, "exp2_aware", game, UNICYCLE_X0))
     ref = _reference(Path(ref_dir) if ref_dir else None, runs)
     if ref is not None:
         series = {"plain S=10000 (paper-exp2)": ref, **series}
@@ -110,11 +130,12 @@ def is_exp2(s: Settings) -> dict:
         ess = np.asarray(ro.ess, float)
         med = np.nanmedian(np.where(np.isfinite(ess), ess, np.nan), axis=0) if np.isfinite(ess).any() else None
         res["series"][name] = dict(series_summary(ro), seconds_per_run=ro.seconds / max(ro.runs, 1),
-                                   ess_share_median=float(np.nanmedian(ess) / ro.samples) if med is not None else None)
+                                   ess_share_median=float(np.nanmedian(ess) / ro.samples) if med is not None else None,
+                                   **compare(ro.failure_probability, ro.ci, ro.runs, pred))
     if ref is not None:
         r = res["series"]["plain S=10000 (paper-exp2)"]
         for name in series:
-            if name.startswith(("importance", "tracking")):
+            if name.startswith(("importance", "tracking", "auto")):
                 row = res["series"][name]
                 lo, hi = r["ci"]
                 row["vs_reference"] = dict(
@@ -147,6 +168,10 @@ def is_exp2(s: Settings) -> dict:
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels(names, fontsize=7, rotation=10)
     ax.set_ylabel("$P_{fail}$ (95% Wilson)")
+    if pred is not None:
+        ax.axhline(pred["failure_probability"], color="C3", lw=1.0,
+                   label=f"predicted saddle $P^*_{{fail}}$ = {pred['failure_probability']:.2g}")
+        ax.legend(fontsize=7)
     ax.set_title("Experiment 2, aware agent: failure probability", fontsize=9)
     figs.append(save_figure(fig, s, "pfail.png"))
     # trajectories: the plain 10⁴ agent beside the tracked agents, with the minimum-action path

@@ -8,6 +8,8 @@ import numpy as np
 
 from .. import examples, plotting
 from ..policies import Feedback, Scaled
+from .auto_series import OWN_KEYS as AUTO_KEYS
+from .auto_series import auto_figure, auto_rows, run_auto_series
 from .common import Settings, provenance, save_figure, series_summary, write_results
 from .pde_validation import saddle_failure_probability
 from .predicted import cached_prediction, compare
@@ -23,7 +25,7 @@ PAPER = {"exp1_gamma2_2": 0.90, "exp1_gamma2_7": 0.64, "exp2_aware": 0.23, "exp2
 def _build(example: str, s: Settings, fixed: tuple[str, ...], **defaults):
     """The example with the experiment's own parameters and the user's ``--set`` overrides;
     overriding a parameter the experiment fixes or sweeps is refused (it would mislabel results)."""
-    over = {k: v for k, v in (s.overrides or {}).items() if k not in ("rv", "pde", "predicted")}
+    over = {k: v for k, v in (s.overrides or {}).items() if k not in ("rv", "pde", "predicted", *AUTO_KEYS)}
     clash = sorted(set(over) & set(fixed))
     if clash:
         raise ValueError(f"--set {', '.join(clash)}: this experiment fixes or sweeps that parameter")
@@ -53,6 +55,7 @@ def paper_exp1(s: Settings) -> dict:
     store = RunStore(s.out, s.resume or s.report_only, ray=s.ray_options)
     res = dict(experiment="paper-exp1", runs=runs, samples=samples, series={})
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    panels = {}
     for ax, g2 in zip(axes, (2.0, 7.0)):
         game = unicycle_game(s, gamma2=g2, eta=0.67)
         ro = run_series(store, f"gamma2={g2:g}", game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed,
@@ -61,7 +64,13 @@ def paper_exp1(s: Settings) -> dict:
         res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key], lam=game.lam,
                                   **_predicted(s, game, UNICYCLE_X0, ro))
         plotting.plot_unicycle_runs(ax, ro, title=f"$\\gamma^2$ = {g2:g}, $\\eta$ = 0.67 (paper: {PAPER[key]:.2f})")
+        auto = auto_rows(run_auto_series(s, store, f"gamma2={g2:g}", game, UNICYCLE_X0),
+                         lambda r, game=game: _predicted(s, game, UNICYCLE_X0, r))
+        res["series"].update({f"{key} {label}": row for label, row in auto.items()})
+        panels[f"$\\gamma^2$ = {g2:g}"] = {f"plain S={samples}": res["series"][key], **auto}
     res["figures"] = [save_figure(fig, s, "paper_exp1.png")]
+    if any(len(rows) > 1 for rows in panels.values()):
+        res["figures"].append(auto_figure(s, panels, "paper_exp1_auto.png"))
     res["provenance"] = provenance(s)
     write_results(s.out, res)
     return res
@@ -75,15 +84,21 @@ def paper_exp2(s: Settings) -> dict:
     res = dict(experiment="paper-exp2", runs=runs, samples=samples, lam=game.lam,
                lam_unaware=game.without_adversary().lam, series={})
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    panels = {}
     for ax, (key, agent, title) in zip(axes, (("exp2_aware", "saddle", "(a) agent aware of the adversary"),
                                               ("exp2_unaware", "unaware", "(b) agent unaware of the adversary"))):
         ro = run_series(store, key, game, UNICYCLE_X0, runs=runs, samples=samples, seed=s.seed, agent=agent,
                         adversary="saddle", bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only)
         # the prediction is the saddle pair's: the unaware agent does not play it
-        pred = _predicted(s, game, UNICYCLE_X0, ro) if agent == "saddle" else {}
-        res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key], **pred)
+        predict = (lambda r: _predicted(s, game, UNICYCLE_X0, r)) if agent == "saddle" else (lambda r: {})
+        res["series"][key] = dict(series_summary(ro), paper_failure_probability=PAPER[key], **predict(ro))
         plotting.plot_unicycle_runs(ax, ro, title=f"{title} (paper: {PAPER[key]:.2f})")
+        auto = auto_rows(run_auto_series(s, store, key, game, UNICYCLE_X0, agent=agent), predict)
+        res["series"].update({f"{key} {label}": row for label, row in auto.items()})
+        panels[title[4:]] = {f"plain S={samples}": res["series"][key], **auto}
     res["figures"] = [save_figure(fig, s, "paper_exp2.png")]
+    if any(len(rows) > 1 for rows in panels.values()):
+        res["figures"].append(auto_figure(s, panels, "paper_exp2_auto.png"))
     res["provenance"] = provenance(s)
     write_results(s.out, res)
     return res

@@ -132,14 +132,17 @@ class RunStore:
     def done(self, series: str) -> dict[int, dict]:
         return self._records.get(series, {})
 
-    def check_meta(self, series: str, meta: dict) -> None:
-        """Record the settings of a series, or refuse to mix runs made with other settings."""
+    def check_meta(self, series: str, meta: dict, ignore: tuple[str, ...] = ()) -> None:
+        """Record the settings of a series, or refuse to mix runs made with other settings (the keys
+        in ``ignore`` excepted)."""
         old = self._meta.get(series)
         if old is None:
             self._meta[series] = meta
             self._write([json.dumps(dict(series=series, meta=meta))])
-        elif json.loads(json.dumps(old)) != json.loads(json.dumps(meta)):
-            diff = sorted(k for k in set(old) | set(meta) if old.get(k) != meta.get(k))
+            return
+        old, new = ({k: v for k, v in json.loads(json.dumps(m)).items() if k not in ignore} for m in (old, meta))
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise ValueError(f"{self.path} holds runs of series {series!r} made with other settings (differing: "
                              f"{', '.join(diff)}); use another --out, or drop --resume to start afresh")
 
@@ -155,7 +158,7 @@ class RunStore:
 def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, samples: int, seed: int,
                agent="saddle", adversary="saddle", bridge: bool = True, progress: bool = True,
                batch: int = 10, importance=False, report_only: bool = False,
-               ray: RayOptions | None = None) -> Rollouts:
+               ray: RayOptions | None = None, thin: bool = False) -> Rollouts:
     """Simulate (or resume) one series of runs and return it rebuilt from the store.
 
     With ``report_only`` nothing is simulated: the series is rebuilt from the runs already
@@ -163,7 +166,9 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
     (default: the store's own, ``RunStore(..., ray=settings.ray_options)``) each missing batch of
     run indices is one Ray task, and the batches are stored as they finish (see
     :mod:`saddlepath.experiments.ray_runner`); the same batches are simulated either way, so the
-    stored runs are the same."""
+    stored runs are the same.  ``thin=True`` stores the runs without their paths and with each
+    decision's ESS rounded to an integer (for series no figure draws: the path is most of a record,
+    and the ESS's decimals most of the rest)."""
     warm = warm_start_of(importance)
     meta = dict(game=game.describe(), x0=[float(v) for v in x0], samples=int(samples), seed=int(seed),
                 agent=as_policy(agent, "agent").name, adversary=as_policy(adversary, "adversary").name,
@@ -174,7 +179,10 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
         if not any(r < runs for r in done):
             raise ValueError(f"no stored runs for series {series!r} in {store.path}")
     else:
-        store.check_meta(series, meta)
+        # the settings must match; a series stored whole, which gains no run, may come from an older
+        # generator (its runs are rebuilt as they are: nothing is mixed)
+        complete = all(r in done for r in range(runs))
+        store.check_meta(series, meta, ignore=("generator",) if complete else ())
 
         def on_batch(part: Rollouts):
             recs = part.run_records()
@@ -182,6 +190,9 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
             per = (part.seconds - part.extra.get("compile_seconds", 0.0)) / max(part.runs, 1)
             for r in recs:
                 r["seconds"] = per
+                if thin:
+                    r.pop("trajectory", None)
+                    r["ess"] = [None if e is None else int(round(e)) for e in r["ess"]]
             store.append(series, recs)
 
         skip = [r for r in range(runs) if r in done]

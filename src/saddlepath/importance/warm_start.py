@@ -224,6 +224,30 @@ class WarmStart:
         entry = dict(k=int(k0), refine_ess=np.stack(essl), refine_ess_plain=np.stack(essp))
         return dataclasses.replace(state, alpha=a, history=state.history + [entry])
 
+    def refine_best(self, state: WarmState, x, k0: int, run_ids, active, key, iterations: int, samples: int,
+                    stream: int) -> tuple[WarmState, np.ndarray]:
+        """``iterations`` cross-entropy steps at one state, each from ``samples`` fresh paths, as a line
+        search: a step whose sample has a lower ESS than the best iterate's is retried from the best
+        one at half the step (an update learnt from a handful of paths can overshoot).  Returns the
+        state holding, per run, the iterate with the highest ESS, and the ESS of each iterate
+        ``(iterations, R)``."""
+        a = np.asarray(state.alpha, float)
+        best, direction = a.copy(), np.zeros_like(a)
+        best_ess, step, history = np.full(state.runs, -np.inf), np.ones(state.runs), []
+        for it in range(int(iterations)):
+            key_it = sprandom.derive_key(int(key), stream, it)
+            mom = path_moments(state.game, x, k0, run_ids, active, key_it, a, samples, state.opts, self.replay,
+                               defensive=self.defensive, feedback=self.feedback)
+            ess = np.nan_to_num(np.asarray(mom["ess"], float), nan=-np.inf)
+            history.append(ess)
+            better = ess > best_ess
+            full_step = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active, 1.0) - a
+            best[better], direction[better] = a[better], full_step[better]
+            best_ess = np.where(better, ess, best_ess)
+            step = np.where(better, 1.0, step / 2)
+            a = best + step[:, None, None] * direction
+        return dataclasses.replace(state, alpha=best), np.stack(history) if history else np.zeros((0, state.runs))
+
     # ------------------------------------------------------------ one decision
     def decide(self, state: WarmState, x, k0: int, run_ids, active, key) -> tuple[dict, WarmState]:
         """One closed-loop decision for all runs: refine (if ``iterations``), estimate with the warm-started

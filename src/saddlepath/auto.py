@@ -1,0 +1,180 @@
+"""Automatic importance sampling: the proposal a decision gets without the user tuning it.
+
+``solve(..., proposal="auto")`` and ``simulate(..., importance="auto")`` build it from the
+decision's state in four steps:
+
+1. **pilot**: a small plain batch; where its effective sample size is already a fair share of
+   its paths (:attr:`AutoImportance.plain_ess_fraction`), the plain estimator decides (a plan
+   would cost time and could only add variance);
+2. **plan**: the minimum-action path from the state (:func:`saddlepath.action.minimum_action`),
+   with widths, barrier weights and clearance taken from the game's own scales
+   (:func:`auto_scales`), and LQR tracking of it (:func:`saddlepath.action.tracking_proposal`)
+   with a defensive share of plain paths;
+3. **refine**: a few cross-entropy steps of the plan's open-loop part with the tracking feedback
+   kept (:meth:`saddlepath.importance.WarmStart.refine_best`), keeping the iterate with the
+   highest ESS: the Laplace expansion misses the exit's pull, which the paths themselves show;
+4. **check**: the refined proposal is kept only if its ESS share beats the pilot's; otherwise,
+   and wherever planning fails, the plain estimator decides and the result's warnings say why.
+
+The importance weights keep every estimate consistent whatever the proposal; the steps above
+only decide how many paths carry the weight.  In a closed loop the proposal is built once from
+the start state and serves every decision of every run (its feedback is defined for every state
+and time); re-planning along the runs is not done yet.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import random as sprandom
+from .action import minimum_action, tracking_proposal
+from .checks import check_count
+from .estimator import get_estimator
+from .game import Game
+from .importance import FeedbackProposal, WarmStart
+from .rollout import EngineOptions, dtype_of
+
+__all__ = ["AutoImportance", "AutoPlan", "auto_scales", "auto_proposal"]
+
+
+def auto_scales(game: Game, x, k0: int = 0) -> dict:
+    """The planner's settings from the game's scales at ``(x, t0 + k0 Δ)``.
+
+    The length scale is ``h = d₀/10`` (``d₀`` the state's signed distance to the boundary),
+    floored at three times what one step's noise and drift move the distance: the soft-exit widths
+    are ``(5h, 2h, h)``, the clearance ``h``, the barrier weights ``(1, 10, 100)/h²`` (a clearance
+    violation of one width held for one unit of time costs 1, 10, 100 nats), the tracking stiffness
+    ``1/(d₀² τ)`` (a deviation of ``d₀`` held over the remaining horizon ``τ`` costs one nat) and the
+    cross-entropy smoothing half-width 2 % of the remaining steps."""
+    x = jnp.asarray(np.asarray(x, float), jnp.float32)
+    t = jnp.float32(game.t0 + k0 * game.dt)
+    d0, grad = jax.value_and_grad(game.safe_set.signed_distance)(x)
+    d0 = float(d0)
+    if not d0 > 0:
+        raise ValueError(f"x={np.asarray(x).tolist()} is not inside the safe set")
+    grad = np.nan_to_num(np.asarray(grad, float))
+    noise = float(np.linalg.norm(grad @ np.asarray(game.Sigma_at(x, t), float))) * np.sqrt(game.dt)
+    drift = abs(float(grad @ np.asarray(game.drift(x, t), float))) * game.dt
+    h = max(d0 / 10, 3 * noise, 3 * drift)
+    remaining = game.steps - int(k0)
+    return dict(widths=(5 * h, 2 * h, h), clearance=h, barriers=(1 / h**2, 10 / h**2, 100 / h**2),
+                stiffness=1.0 / (d0**2 * remaining * game.dt), smooth=max(1, round(0.02 * remaining)), d0=d0)
+
+
+@dataclass(frozen=True)
+class AutoImportance:
+    """The settings of automatic importance sampling (``proposal="auto"``, ``importance="auto"``).
+
+    pilot_samples: plain paths of the pilot batch (as many as a refinement step draws: heavy-tailed
+        weights make a small batch's ESS share look better than a large one's, so the two shares are
+        compared at equal sizes).
+    plain_ess_fraction: the plain estimator decides where the pilot's ESS is at least this share of its paths.
+    defensive: share of plain paths in the proposal's mixture.
+    refine_iterations, refine_samples: cross-entropy steps of the plan and paths per step.
+    """
+
+    pilot_samples: int = 10_000
+    plain_ess_fraction: float = 0.05
+    defensive: float = 0.1
+    refine_iterations: int = 6
+    refine_samples: int = 10_000
+
+    def __post_init__(self):
+        check_count("pilot_samples", self.pilot_samples, minimum=2)
+        check_count("refine_iterations", self.refine_iterations)
+        check_count("refine_samples", self.refine_samples, minimum=2)
+        if not 0 <= self.plain_ess_fraction <= 1:
+            raise ValueError(f"plain_ess_fraction must be in [0, 1], got {self.plain_ess_fraction}")
+        if not 0 <= self.defensive < 1:
+            raise ValueError(f"defensive must be in [0, 1), got {self.defensive}")
+
+    def describe(self) -> dict:
+        """The settings, for results files."""
+        return dict(proposal="auto", **asdict(self))
+
+
+@dataclass
+class AutoPlan:
+    """What :func:`auto_proposal` chose at one state: ``proposal`` (``None``: the plain estimator),
+    ``method`` (``"plain"`` or ``"tracking"``), the pilot's and the refined proposal's ESS shares,
+    the refinement's ESS per iteration, the seconds spent, the scales used and any warnings."""
+
+    proposal: FeedbackProposal | None
+    method: str
+    pilot_ess_fraction: float
+    ess_fraction: float = float("nan")
+    refine_ess: list = field(default_factory=list)
+    seconds: float = 0.0
+    scales: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+
+    def describe(self) -> dict:
+        """A JSON-friendly summary (the proposal named, not written)."""
+        return dict(method=self.method, pilot_ess_fraction=self.pilot_ess_fraction, ess_fraction=self.ess_fraction,
+                    refine_ess=self.refine_ess, seconds=self.seconds, warnings=list(self.warnings),
+                    scales={k: (list(v) if isinstance(v, tuple) else v) for k, v in self.scales.items()})
+
+
+def _pilot_ess(game: Game, x, k0: int, samples: int, opts: EngineOptions, key) -> float:
+    est = get_estimator(game, 1, samples, opts)
+    res = est(jnp.asarray(np.asarray(x, float)[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key)
+    ess = float(jax.device_get(res["ess"])[0])
+    return ess if np.isfinite(ess) else 0.0
+
+
+def _plan(game: Game, x, k0: int, settings: AutoImportance, scales: dict) -> FeedbackProposal:
+    ma = minimum_action(game, x, k0, widths=scales["widths"], barriers=scales["barriers"],
+                        clearance=scales["clearance"])
+    if not (np.isfinite(ma.action) and np.all(np.isfinite(ma.alpha))):
+        raise FloatingPointError(f"the minimum action is not finite ({ma.action})")
+    return tracking_proposal(game, x, k0, stiffness=scales["stiffness"], defensive=settings.defensive, ma=ma)
+
+
+def _refine(game: Game, prop: FeedbackProposal, x, k0: int, settings: AutoImportance, scales: dict,
+            opts: EngineOptions, key) -> tuple[FeedbackProposal, np.ndarray]:
+    warm = WarmStart(proposal=prop, defensive=settings.defensive, smooth=scales["smooth"])
+    state = warm.init(game, 1, settings.refine_samples, opts, k0=k0)
+    xj = jnp.asarray(np.asarray(x, float)[None], dtype_of(opts.dtype))
+    state, ess = warm.refine_best(state, xj, k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key,
+                                  settings.refine_iterations, settings.refine_samples, sprandom.Stream.AUTO_REFINE)
+    refined = FeedbackProposal(prop.fn, alpha=np.array(state.alpha[0]), start=0, defensive=prop.defensive,
+                               fallback=True, label=f"auto({prop.label})")
+    return refined, ess[:, 0]
+
+
+def auto_proposal(game: Game, x, k0: int = 0, *, opts: EngineOptions = EngineOptions(), seed: int = 0,
+                  settings: AutoImportance | None = None) -> AutoPlan:
+    """The automatic proposal at ``(x, t0 + k0 Δ)`` (see the module notes); never raises for a game on
+    which planning fails: the plain estimator decides and :attr:`AutoPlan.warnings` says why."""
+    settings = settings or AutoImportance()
+    t_start = time.perf_counter()
+    x = np.asarray(x, float)
+    pilot_key = sprandom.seed_key(seed, sprandom.Stream.AUTO_PILOT)
+    pilot = _pilot_ess(game, x, k0, int(settings.pilot_samples), opts, pilot_key) / settings.pilot_samples
+    plan = AutoPlan(proposal=None, method="plain", pilot_ess_fraction=pilot)
+    if pilot >= settings.plain_ess_fraction:
+        plan.seconds = time.perf_counter() - t_start
+        return plan
+    try:
+        plan.scales = auto_scales(game, x, k0)
+        prop = _plan(game, x, k0, settings, plan.scales)
+        refine_key = sprandom.seed_key(seed, sprandom.Stream.AUTO_REFINE)
+        prop, ess = _refine(game, prop, x, k0, settings, plan.scales, opts, refine_key)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as e:
+        plan.warnings.append(f"auto importance sampling: planning failed ({e}); the plain estimator decides")
+        plan.seconds = time.perf_counter() - t_start
+        return plan
+    plan.refine_ess = [float(v) for v in ess]
+    plan.ess_fraction = float(np.max(ess)) / settings.refine_samples if ess.size else float("nan")
+    if not plan.ess_fraction > pilot:
+        plan.warnings.append(f"auto importance sampling: the planned proposal's ESS share ({plan.ess_fraction:.2g}) "
+                             f"is not above the plain estimator's ({pilot:.2g}); the plain estimator decides")
+    else:
+        plan.proposal, plan.method = prop, "tracking"
+    plan.seconds = time.perf_counter() - t_start
+    return plan
