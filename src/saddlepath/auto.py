@@ -34,7 +34,7 @@ import numpy as np
 from . import random as sprandom
 from .action import minimum_action, tracking_proposal
 from .checks import check_count
-from .estimator import get_estimator
+from .estimator import solve_plain
 from .game import Game
 from .importance import FeedbackProposal, WarmStart
 from .rollout import EngineOptions, dtype_of
@@ -121,9 +121,7 @@ class AutoPlan:
 
 
 def _pilot_ess(game: Game, x, k0: int, samples: int, opts: EngineOptions, key) -> float:
-    est = get_estimator(game, 1, samples, opts)
-    res = est(jnp.asarray(np.asarray(x, float)[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key)
-    ess = float(jax.device_get(res["ess"])[0])
+    ess = float(solve_plain(game, np.asarray(x, float), k0, samples, opts, key).ess)
     return ess if np.isfinite(ess) else 0.0
 
 
