@@ -127,7 +127,7 @@ def test_fixed_proposal_in_closed_loop(quadratic):
     counts as degenerate reproduces the plain closed loop exactly (every decision falls back)."""
     x0 = np.array([0.3, -0.2])
     prop = tracking_proposal(quadratic, x0)
-    plain = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, progress=False)
+    plain = sp.simulate(quadratic, x0, importance=False, runs=2, samples=400, seed=5, progress=False)
     imp = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, importance=prop, progress=False)
     assert imp.extra["importance"] and sum(imp.extra["fallbacks"]) == 0
     # the ESS deficit 1 − ESS/S: under 1 % at every decision with the proposal, ~10 % plain
@@ -188,19 +188,53 @@ def test_warm_start_on_a_feedback_proposal(quadratic):
     assert warm.describe()["proposal"]["proposal"] == "Feedback"
     x = jnp.asarray(np.stack([x0, x0 + 0.05]), jnp.float32)
     ids, act, key, k0 = jnp.asarray([3, 4], jnp.uint32), jnp.ones(2, bool), 17, 5
-    est = get_estimator(quadratic, 2, 400, EngineOptions(), proposal=True, feedback=prop.feedback)
+    est = get_estimator(quadratic, 2, 400, EngineOptions(), proposal=True, tracking=True)
     res = est(x, k0, ids, act, jnp.uint32(key), warm.alpha(state))
-    mom = path_moments(quadratic, x, k0, ids, act, key, state.alpha, 400, feedback=prop.feedback)
+    mom = path_moments(quadratic, x, k0, ids, act, key, state.alpha, 400, tracking=True)
     assert np.max(mom["replay_mismatch"]) < 1e-3
     np.testing.assert_allclose(mom["ess"], np.asarray(res["ess"]), rtol=1e-4)
     np.testing.assert_allclose(mom["m"], np.asarray(res["m"]), rtol=1e-4, atol=1e-6)
     # without the feedback the replay would follow other paths
-    off = path_moments(quadratic, x, k0, ids, act, key, state.alpha, 400)
+    off = path_moments(quadratic, x, k0, ids, act, key, state.alpha[..., :quadratic.k], 400)
     assert not np.allclose(off["ess"], mom["ess"], rtol=1e-3)
     # starting at the (near) optimum an update can only add its sampling noise: a small step keeps it
     # there (with the default step 0.5 and 400 paths the ESS drifts down to ~50 before a fallback resets it)
     slow = WarmStart(proposal=prop, step=0.1)
     ro = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, importance=slow, progress=False)
-    plain = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, progress=False)
+    plain = sp.simulate(quadratic, x0, importance=False, runs=2, samples=400, seed=5, progress=False)
     worst, typical = 400 - np.nanmin(ro.ess), 400 - np.nanmedian(plain.ess)
     assert worst < 0.5 * typical, (worst, typical)
+
+
+# ------------------------------------------------------------- tables, not functions
+def test_tracking_proposals_are_data_to_one_compiled_estimator(quadratic):
+    """A tracking proposal is tables the engine reads: its drift is ᾱ_j + K_j (x̄_j − x), a second plan
+    from another state reuses the compiled estimator (no trace), and the same FeedbackProposal law
+    written as a function gives the same estimate (same paths) up to float rounding."""
+    import jax.numpy as jnp
+
+    from saddlepath.estimator import trace_count
+    from saddlepath.importance import FeedbackProposal
+
+    x0, x1 = np.array([0.3, -0.2]), np.array([-0.1, 0.25])
+    prop = tracking_proposal(quadratic, x0)
+    x = np.array([0.05, 0.4])
+    j = 7
+    expect = prop.alpha[j] + prop.gains[j] @ (prop.nominal[j] - x)
+    np.testing.assert_allclose(prop.drift(x, j), expect, rtol=1e-5, atol=1e-6)
+    a = sp.solve(quadratic, x0, samples=2000, seed=2, proposal=prop)
+    traces = trace_count()
+    b = sp.solve(quadratic, x1, samples=2000, seed=2, proposal=tracking_proposal(quadratic, x1))
+    assert trace_count() == traces
+    assert b.ess > 0.9 * 2000
+    K, xb, t0, dt = jnp.asarray(prop.gains, jnp.float32), jnp.asarray(prop.nominal, jnp.float32), quadratic.t0, quadratic.dt
+
+    def fn(x, t):
+        step = jnp.clip(jnp.round((t - t0) / dt).astype(jnp.int32), 0, quadratic.steps - 1)
+        return K[step] @ (xb[step] - x)
+
+    c = sp.solve(quadratic, x0, samples=2000, seed=2, proposal=FeedbackProposal(fn, alpha=prop.alpha, start=0))
+    np.testing.assert_allclose(c.u, a.u, rtol=1e-4, atol=1e-5)
+    assert c.log_xi == pytest.approx(a.log_xi, abs=1e-5)
+    with pytest.raises(ValueError, match="alpha \\(N, k\\), gains \\(N, k, n\\)"):
+        sp.importance.TrackingProposal(alpha=prop.alpha, gains=prop.gains[:, :1], nominal=prop.nominal)

@@ -113,3 +113,51 @@ def test_importance_argument_is_checked(pursuit_game):
 def test_auto_settings_are_checked(bad):
     with pytest.raises(ValueError):
         AutoImportance(**bad)
+
+
+def test_closed_loop_replans_runs_that_leave_the_tube():
+    """``importance="auto"`` re-plans a run from its own state when it leaves the plan's tube (here a
+    narrow one, so that it happens within a short horizon), records per decision whether it did and
+    the planning time, and the records round-trip through the run store's format."""
+    game = sp.examples.unicycle(gamma2=3.0, eta=1.0, T=1.5)
+    settings = AutoImportance(pilot_samples=2000, refine_samples=2000, refine_iterations=3, tube=0.02,
+                              replan_every=10, replan_iterations=20)
+    ro = sp.simulate(game, EXP2_X0, runs=4, samples=300, seed=2, importance=settings, progress=False)
+    assert ro.extra["auto"]["method"] == "tracking"
+    assert ro.replanned.shape == ro.ess.shape == (4, game.steps)
+    assert ro.replanned.any()
+    steps = np.nonzero(ro.replanned.any(axis=0))[0]
+    assert np.all(steps % 10 == 0) and np.all(steps > 0)
+    assert np.all(ro.plan_seconds[ro.replanned] > 0) and ro.summary()["replans"] == int(ro.replanned.sum())
+    back = sp.Rollouts.from_records(ro.run_records(), dict(game=ro.game, samples=300, seed=2, agent="saddle",
+                                    adversary="saddle", bridge=True), game.steps, game.n)
+    np.testing.assert_array_equal(back.replanned, ro.replanned)
+    assert back.plan_seconds.sum() == pytest.approx(ro.plan_seconds.sum(), abs=1e-3)
+    # without re-planning the same runs use the start's plan throughout
+    fixed = sp.simulate(game, EXP2_X0, runs=4, samples=300, seed=2, progress=False,
+                        importance=AutoImportance(**{**settings.__dict__, "replan": False}))
+    assert not fixed.replanned.any() and fixed.extra["auto"]["method"] == "tracking"
+
+
+def test_the_plain_share_is_cross_checked_by_the_plans_paths():
+    """Where a heavy-tailed plain pilot overstates its own ESS (the unicycle's chance-constrained start,
+    γ² = 7, η = 0.6843, where the chance-constraint experiment's pilot alone once chose the plain
+    estimator and every run failed), the plan's paths estimate the plain estimator's share more than
+    ten times lower, and the plan is kept."""
+    game = sp.examples.unicycle(gamma2=7.0, eta=0.6843)
+    plan = auto_proposal(game, EXP2_X0, seed=0)
+    assert plan.method == "tracking", plan.warnings
+    assert plan.plain_cross_ess_fraction < 0.1 * plan.pilot_ess_fraction
+    assert plan.ess_fraction > plan.plain_cross_ess_fraction
+
+
+def test_auto_is_the_default_and_plain_is_one_argument_away(pursuit_game):
+    """``simulate(game, x0)`` uses automatic importance sampling; where it keeps the plain estimator
+    the runs are the plain ones to the bit, and ``importance=False`` is the paper's plain estimator."""
+    auto = sp.simulate(pursuit_game, PURSUIT_X0, runs=3, samples=200, seed=4, progress=False)
+    plain = sp.simulate(pursuit_game, PURSUIT_X0, runs=3, samples=200, seed=4, importance=False, progress=False)
+    assert auto.extra["auto"]["method"] == "plain" and "auto" not in plain.extra
+    np.testing.assert_array_equal(auto.trajectories, plain.trajectories)
+    # fixed policies on both seats: nothing to sample, nothing planned
+    fixed = sp.simulate(pursuit_game, PURSUIT_X0, runs=1, samples=2, agent="none", adversary="none", progress=False)
+    assert "auto" not in fixed.extra

@@ -59,8 +59,12 @@ def test_simulate_importance_options(capsys):
                  "--warmup", "1"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["importance"] is True and d["runs"] == 2
-    with pytest.raises(SystemExit, match="need --importance"):
-        main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--defensive", "0.2"])
+    with pytest.raises(SystemExit, match="not --importance plain"):
+        main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--importance", "plain", "--defensive", "0.2"])
+    # the default is automatic importance sampling (plain sampling on pursuit–evasion, whose weights are fine)
+    assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--json", "--no-progress"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["auto"]["method"] == "plain" and d["importance"] is False
     assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--importance", "--defensive", "1.5"]) == 2
     assert "defensive must be in [0, 1)" in capsys.readouterr().err
     # one fixed state-feedback proposal (minimum action + tracking)

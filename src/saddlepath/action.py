@@ -38,9 +38,9 @@ import numpy as np
 import scipy.optimize
 
 from .game import Game
-from .importance import FeedbackProposal
+from .importance import TrackingProposal
 
-__all__ = ["MinimumAction", "minimum_action", "tracking_gains", "tracking_proposal"]
+__all__ = ["MinimumAction", "minimum_action", "tracking_gains", "tracking_proposal", "action_step"]
 
 
 @dataclass(frozen=True)
@@ -72,8 +72,22 @@ class MinimumAction:
     settings: dict = field(default_factory=dict)  #: the optimiser's inputs (widths, barriers, clearance, …)
 
 
+def action_step(game: Game, x, dmin, t, a, width, clearance):
+    """One step of the smoothed action along the drifted path: the next state, the running minimum
+    of the signed distance, the step's soft-survival cost ``q V Δ + (q − q') η`` and its clearance
+    barrier (the squared soft violation of the clearance, which does not saturate inside the walls)."""
+    v = game.state_cost(x, t)
+    x1 = x + (game.drift(x, t) + game.Sigma_at(x, t) @ a) * float(game.dt)
+    d1 = game.safe_set.signed_distance(x1)
+    dmin1 = jnp.minimum(dmin, d1)
+    q, q1 = jax.nn.sigmoid(dmin / width), jax.nn.sigmoid(dmin1 / width)
+    c = q * v * float(game.dt) + (q - q1) * float(game.eta)
+    b = (width * jax.nn.softplus((clearance - d1) / width)) ** 2 * float(game.dt)
+    return x1, dmin1, c, b
+
+
 def _action_fn(game: Game, k0: int, width: float, barrier: float, clearance: float):
-    lam, eta, dt = float(game.lam), float(game.eta), float(game.dt)
+    lam, dt = float(game.lam), float(game.dt)
     t0 = float(game.t0)
     N = game.steps
     ts = jnp.asarray(t0 + dt * np.arange(k0, N), jnp.float32)
@@ -83,14 +97,7 @@ def _action_fn(game: Game, k0: int, width: float, barrier: float, clearance: flo
         def step(carry, inp):
             x, dmin = carry
             t, ak = inp
-            v = game.state_cost(x, t)
-            x1 = x + (game.drift(x, t) + game.Sigma_at(x, t) @ ak) * dt
-            d1 = sd(x1)
-            dmin1 = jnp.minimum(dmin, d1)
-            q, q1 = jax.nn.sigmoid(dmin / width), jax.nn.sigmoid(dmin1 / width)
-            c = q * v * dt + (q - q1) * eta
-            # the barrier: squared soft violation of the clearance, does not saturate inside the walls
-            b = (width * jax.nn.softplus((clearance - d1) / width)) ** 2 * dt
+            x1, dmin1, c, b = action_step(game, x, dmin, t, ak, width, clearance)
             return (x1, dmin1), (c, b, x1)
 
         (xN, dminN), (c, b, xs) = jax.lax.scan(step, (x0, sd(x0)), (ts, a))
@@ -236,7 +243,7 @@ def tracking_proposal(game: Game, x, k0: int = 0, *, stiffness: float = 0.0, def
     """A state-feedback proposal ``α(x, t) = ᾱ_j + K_j (x̄_j − x)``: the minimum-action drift plus LQR
     tracking of its path (:func:`tracking_gains`), defined for every state and time of the horizon.
 
-    Returns a :class:`saddlepath.importance.FeedbackProposal` (``defensive`` as there; ``kw`` go to
+    Returns a :class:`saddlepath.importance.TrackingProposal` (``defensive`` as there; ``kw`` go to
     :func:`minimum_action` unless ``ma`` is given).  The law is global, so one proposal serves every
     later decision of a closed loop from any state (``simulate(..., importance=proposal)``).
 
@@ -255,15 +262,8 @@ def tracking_proposal(game: Game, x, k0: int = 0, *, stiffness: float = 0.0, def
     xbar = np.zeros((N + 1, game.n))
     xbar[k0:] = ma.path
     xbar[:k0] = ma.path[0]
-    gains = jnp.asarray(K, jnp.float32)
-    nominal = jnp.asarray(xbar[:N], jnp.float32)
-    t0, dt = float(game.t0), float(game.dt)
-
-    def fn(x, t):
-        step = jnp.clip(jnp.round((t - t0) / dt).astype(jnp.int32), 0, N - 1)
-        return gains[step].astype(x.dtype) @ (nominal[step].astype(x.dtype) - x)
-
     # the inputs that define the proposal (not the optimiser's output: resumed experiments compare labels)
     label = (f"tracking(stiffness={float(stiffness):g}, k0={k0}, x0={np.round(np.asarray(x, float), 6).tolist()}, "
              f"minimum_action={ma.settings})")
-    return FeedbackProposal(fn, alpha=ma.alpha, start=0, defensive=defensive, fallback=bool(fallback), label=label)
+    return TrackingProposal(alpha=ma.alpha, gains=K, nominal=xbar[:N], defensive=defensive, fallback=bool(fallback),
+                            label=label)

@@ -3,9 +3,9 @@
 ``solve(..., proposal="auto")`` and ``simulate(..., importance="auto")`` build it from the
 decision's state in four steps:
 
-1. **pilot**: a small plain batch; where its effective sample size is already a fair share of
-   its paths (:attr:`AutoImportance.plain_ess_fraction`), the plain estimator decides (a plan
-   would cost time and could only add variance);
+1. **pilot**: a plain batch; where its effective sample size is already half its paths or more
+   (:attr:`AutoImportance.plain_ess_fraction`), the plain estimator decides (a plan would cost
+   time and could at most halve the variance);
 2. **plan**: the minimum-action path from the state (:func:`saddlepath.action.minimum_action`),
    with widths, barrier weights and clearance taken from the game's own scales
    (:func:`auto_scales`), and LQR tracking of it (:func:`saddlepath.action.tracking_proposal`)
@@ -13,7 +13,10 @@ decision's state in four steps:
 3. **refine**: a few cross-entropy steps of the plan's open-loop part with the tracking feedback
    kept (:meth:`saddlepath.importance.WarmStart.refine_best`), keeping the iterate with the
    highest ESS: the Laplace expansion misses the exit's pull, which the paths themselves show;
-4. **check**: the refined proposal is kept only if its ESS share beats the pilot's; otherwise,
+4. **check**: the refined proposal is kept only if its ESS share beats the plain estimator's,
+   taken as the lower of the pilot's own and the one the plan's paths estimate
+   (``E_P[w²] = E_Q[w² dP/dQ]``): a heavy-tailed plain batch overstates its own ESS, and the
+   plan's paths, drawn where the weight is, see the tail it missed.  Otherwise,
    and wherever planning fails, the plain estimator decides and the result's warnings say why.
 
 The importance weights keep every estimate consistent whatever the proposal; the steps above
@@ -24,7 +27,9 @@ and time); re-planning along the runs is not done yet.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+import weakref
 from dataclasses import asdict, dataclass, field
 
 import jax
@@ -36,10 +41,24 @@ from .action import minimum_action, tracking_proposal
 from .checks import check_count
 from .estimator import solve_plain
 from .game import Game
-from .importance import FeedbackProposal, WarmStart
+from .importance import TrackingProposal, WarmStart
 from .rollout import EngineOptions, dtype_of
 
-__all__ = ["AutoImportance", "AutoPlan", "auto_scales", "auto_proposal"]
+__all__ = ["AutoImportance", "AUTO_V1", "AutoPlan", "auto_scales", "auto_proposal"]
+
+
+_SCALE_INPUTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _scale_inputs(game: Game):
+    """``(x, t) -> (d, ∇d, Σ, f)`` compiled once per game (a closed loop asks at every re-plan)."""
+    if game not in _SCALE_INPUTS:
+        def inputs(x, t):
+            d, grad = jax.value_and_grad(game.safe_set.signed_distance)(x)
+            return d, grad, game.Sigma_at(x, t), game.drift(x, t)
+
+        _SCALE_INPUTS[game] = jax.jit(inputs)
+    return _SCALE_INPUTS[game]
 
 
 def auto_scales(game: Game, x, k0: int = 0) -> dict:
@@ -53,13 +72,13 @@ def auto_scales(game: Game, x, k0: int = 0) -> dict:
     cross-entropy smoothing half-width 2 % of the remaining steps."""
     x = jnp.asarray(np.asarray(x, float), jnp.float32)
     t = jnp.float32(game.t0 + k0 * game.dt)
-    d0, grad = jax.value_and_grad(game.safe_set.signed_distance)(x)
+    d0, grad, sigma, f = jax.device_get(_scale_inputs(game)(x, t))
     d0 = float(d0)
     if not d0 > 0:
         raise ValueError(f"x={np.asarray(x).tolist()} is not inside the safe set")
     grad = np.nan_to_num(np.asarray(grad, float))
-    noise = float(np.linalg.norm(grad @ np.asarray(game.Sigma_at(x, t), float))) * np.sqrt(game.dt)
-    drift = abs(float(grad @ np.asarray(game.drift(x, t), float))) * game.dt
+    noise = float(np.linalg.norm(grad @ np.asarray(sigma, float))) * np.sqrt(game.dt)
+    drift = abs(float(grad @ np.asarray(f, float))) * game.dt
     h = max(d0 / 10, 3 * noise, 3 * drift)
     remaining = game.steps - int(k0)
     return dict(widths=(5 * h, 2 * h, h), clearance=h, barriers=(1 / h**2, 10 / h**2, 100 / h**2),
@@ -73,29 +92,64 @@ class AutoImportance:
     pilot_samples: plain paths of the pilot batch (as many as a refinement step draws: heavy-tailed
         weights make a small batch's ESS share look better than a large one's, so the two shares are
         compared at equal sizes).
-    plain_ess_fraction: the plain estimator decides where the pilot's ESS is at least this share of its paths.
+    plain_ess_fraction: the plain estimator decides, without planning, where the pilot's ESS is at least this
+        share of its paths (a plan could then at most halve the variance).
     defensive: share of plain paths in the proposal's mixture.
     refine_iterations, refine_samples: cross-entropy steps of the plan and paths per step.
+    cross_check: the plain estimator's ESS share is the lower of the pilot's and the plan's paths'
+        estimate of it (step 4 of the module notes); ``False``: the pilot's alone.
+    replan: in a closed loop, re-plan a run's proposal from its state (:mod:`saddlepath.replan`)
+        when it leaves the tube, radius ``tube`` times the start's distance to the boundary, or a
+        decision's ESS falls below ``replan_ess_fraction`` of its paths; re-plans happen every
+        ``replan_every`` steps, with ``replan_iterations`` optimiser iterations per width and
+        ``replan_refine`` cross-entropy steps at the decision's sample size.
     """
 
     pilot_samples: int = 10_000
-    plain_ess_fraction: float = 0.05
+    plain_ess_fraction: float = 0.5
     defensive: float = 0.1
     refine_iterations: int = 6
     refine_samples: int = 10_000
+    cross_check: bool = True
+    replan: bool = True
+    tube: float = 0.5
+    replan_ess_fraction: float = 0.02
+    replan_every: int = 50
+    replan_iterations: int = 20
+    replan_refine: int = 3
 
     def __post_init__(self):
         check_count("pilot_samples", self.pilot_samples, minimum=2)
         check_count("refine_iterations", self.refine_iterations)
         check_count("refine_samples", self.refine_samples, minimum=2)
+        check_count("replan_every", self.replan_every, minimum=1)
+        check_count("replan_iterations", self.replan_iterations, minimum=1)
+        check_count("replan_refine", self.replan_refine)
+        if not (np.isfinite(self.tube) and self.tube > 0):
+            raise ValueError(f"tube must be a positive number, got {self.tube}")
+        if not 0 <= self.replan_ess_fraction <= 1:
+            raise ValueError(f"replan_ess_fraction must be in [0, 1], got {self.replan_ess_fraction}")
         if not 0 <= self.plain_ess_fraction <= 1:
             raise ValueError(f"plain_ess_fraction must be in [0, 1], got {self.plain_ess_fraction}")
         if not 0 <= self.defensive < 1:
             raise ValueError(f"defensive must be in [0, 1), got {self.defensive}")
 
     def describe(self) -> dict:
-        """The settings, for results files."""
-        return dict(proposal="auto", **asdict(self))
+        """The settings, for results files.  Settings added after the first version (:data:`AUTO_V1`)
+        are written only where they differ from its behaviour, so stored series made with it still
+        match."""
+        d = dict(proposal="auto", **asdict(self))
+        if not self.cross_check:
+            del d["cross_check"]
+        if not self.replan:
+            for name in ("replan", "tube", "replan_ess_fraction", "replan_every", "replan_iterations", "replan_refine"):
+                del d[name]
+        return d
+
+
+#: the first version's settings (pilot threshold 5 %, the pilot's ESS share alone, one plan per closed
+#: loop), with which the chance-constraint experiment's stored unicycle series were played
+AUTO_V1 = AutoImportance(plain_ess_fraction=0.05, cross_check=False, replan=False)
 
 
 @dataclass
@@ -104,10 +158,12 @@ class AutoPlan:
     ``method`` (``"plain"`` or ``"tracking"``), the pilot's and the refined proposal's ESS shares,
     the refinement's ESS per iteration, the seconds spent, the scales used and any warnings."""
 
-    proposal: FeedbackProposal | None
+    proposal: TrackingProposal | None
     method: str
     pilot_ess_fraction: float
     ess_fraction: float = float("nan")
+    #: the plain estimator's ESS share estimated from the plan's own paths (``E_P[w²] = E_Q[w² dP/dQ]``)
+    plain_cross_ess_fraction: float = float("nan")
     refine_ess: list = field(default_factory=list)
     seconds: float = 0.0
     scales: dict = field(default_factory=dict)
@@ -116,6 +172,7 @@ class AutoPlan:
     def describe(self) -> dict:
         """A JSON-friendly summary (the proposal named, not written)."""
         return dict(method=self.method, pilot_ess_fraction=self.pilot_ess_fraction, ess_fraction=self.ess_fraction,
+                    plain_cross_ess_fraction=self.plain_cross_ess_fraction,
                     refine_ess=self.refine_ess, seconds=self.seconds, warnings=list(self.warnings),
                     scales={k: (list(v) if isinstance(v, tuple) else v) for k, v in self.scales.items()})
 
@@ -125,7 +182,7 @@ def _pilot_ess(game: Game, x, k0: int, samples: int, opts: EngineOptions, key) -
     return ess if np.isfinite(ess) else 0.0
 
 
-def _plan(game: Game, x, k0: int, settings: AutoImportance, scales: dict) -> FeedbackProposal:
+def _plan(game: Game, x, k0: int, settings: AutoImportance, scales: dict) -> TrackingProposal:
     ma = minimum_action(game, x, k0, widths=scales["widths"], barriers=scales["barriers"],
                         clearance=scales["clearance"])
     if not (np.isfinite(ma.action) and np.all(np.isfinite(ma.alpha))):
@@ -133,16 +190,17 @@ def _plan(game: Game, x, k0: int, settings: AutoImportance, scales: dict) -> Fee
     return tracking_proposal(game, x, k0, stiffness=scales["stiffness"], defensive=settings.defensive, ma=ma)
 
 
-def _refine(game: Game, prop: FeedbackProposal, x, k0: int, settings: AutoImportance, scales: dict,
-            opts: EngineOptions, key) -> tuple[FeedbackProposal, np.ndarray]:
+def _refine(game: Game, prop: TrackingProposal, x, k0: int, settings: AutoImportance, scales: dict,
+            opts: EngineOptions, key) -> tuple[TrackingProposal, np.ndarray, np.ndarray]:
     warm = WarmStart(proposal=prop, defensive=settings.defensive, smooth=scales["smooth"])
     state = warm.init(game, 1, settings.refine_samples, opts, k0=k0)
     xj = jnp.asarray(np.asarray(x, float)[None], dtype_of(opts.dtype))
-    state, ess = warm.refine_best(state, xj, k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key,
-                                  settings.refine_iterations, settings.refine_samples, sprandom.Stream.AUTO_REFINE)
-    refined = FeedbackProposal(prop.fn, alpha=np.array(state.alpha[0]), start=0, defensive=prop.defensive,
-                               fallback=True, label=f"auto({prop.label})")
-    return refined, ess[:, 0]
+    state, ess, ess_plain = warm.refine_best(state, xj, k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key,
+                                             settings.refine_iterations, settings.refine_samples,
+                                             sprandom.Stream.AUTO_REFINE)
+    refined = dataclasses.replace(prop, alpha=np.array(state.alpha[0][:, :game.k]), fallback=True,
+                                  label=f"auto({prop.label})")
+    return refined, ess[:, 0], ess_plain[:, 0]
 
 
 def auto_proposal(game: Game, x, k0: int = 0, *, opts: EngineOptions = EngineOptions(), seed: int = 0,
@@ -162,16 +220,19 @@ def auto_proposal(game: Game, x, k0: int = 0, *, opts: EngineOptions = EngineOpt
         plan.scales = auto_scales(game, x, k0)
         prop = _plan(game, x, k0, settings, plan.scales)
         refine_key = sprandom.seed_key(seed, sprandom.Stream.AUTO_REFINE)
-        prop, ess = _refine(game, prop, x, k0, settings, plan.scales, opts, refine_key)
+        prop, ess, ess_plain = _refine(game, prop, x, k0, settings, plan.scales, opts, refine_key)
     except (ValueError, FloatingPointError, np.linalg.LinAlgError) as e:
         plan.warnings.append(f"auto importance sampling: planning failed ({e}); the plain estimator decides")
         plan.seconds = time.perf_counter() - t_start
         return plan
     plan.refine_ess = [float(v) for v in ess]
-    plan.ess_fraction = float(np.max(ess)) / settings.refine_samples if ess.size else float("nan")
-    if not plan.ess_fraction > pilot:
+    best = int(np.argmax(ess)) if ess.size else 0
+    plan.ess_fraction = float(ess[best]) / settings.refine_samples if ess.size else float("nan")
+    plan.plain_cross_ess_fraction = float(ess_plain[best]) / settings.refine_samples if ess.size else float("nan")
+    plain_share = float(np.nanmin([pilot, plan.plain_cross_ess_fraction])) if settings.cross_check else pilot
+    if not plan.ess_fraction > plain_share:
         plan.warnings.append(f"auto importance sampling: the planned proposal's ESS share ({plan.ess_fraction:.2g}) "
-                             f"is not above the plain estimator's ({pilot:.2g}); the plain estimator decides")
+                             f"is not above the plain estimator's ({plain_share:.2g}); the plain estimator decides")
     else:
         plan.proposal, plan.method = prop, "tracking"
     plan.seconds = time.perf_counter() - t_start

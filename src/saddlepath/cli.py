@@ -70,7 +70,7 @@ def _overrides(items: list[str] | None) -> dict:
 
 
 def _importance(args, game=None, x=None):
-    """``simulate``'s ``importance`` argument from the command line."""
+    """``simulate``'s ``importance`` argument from the command line (default: ``"auto"``)."""
     defensive = DEFAULT_DEFENSIVE if args.defensive is None else args.defensive
     if args.tracking is not None:
         if args.importance:
@@ -80,11 +80,12 @@ def _importance(args, game=None, x=None):
         if not (args.tracking >= 0):
             raise SystemExit(f"--tracking must be a stiffness >= 0, got {args.tracking}")
         return tracking_proposal(game, x, stiffness=args.tracking, defensive=defensive)
-    if not args.importance:
+    mode = args.importance or "auto"
+    if mode == "plain":
         if args.defensive is not None or args.warmup:
-            raise SystemExit("--defensive and --warmup need --importance or --tracking")
+            raise SystemExit("--defensive and --warmup need importance sampling, not --importance plain")
         return False
-    if args.importance == "auto":
+    if mode == "auto":
         if args.warmup:
             raise SystemExit("--warmup applies to --importance warm, not to --importance auto")
         return AutoImportance() if args.defensive is None else AutoImportance(defensive=args.defensive)
@@ -142,9 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=100, help="number of closed-loop runs (default 100)")
     p.add_argument("--agent", default="saddle", choices=("saddle", "unaware", "none"), help="agent policy")
     p.add_argument("--adversary", default="saddle", choices=("saddle", "none"), help="adversary policy")
-    p.add_argument("--importance", nargs="?", const="warm", default=None, choices=("warm", "auto"),
-                   help="importance sampling for the decisions: 'auto' plans a proposal from the start state "
-                        "(plain sampling where plain weights are fine; saddlepath.auto); no value or 'warm': "
+    p.add_argument("--importance", nargs="?", const="warm", default=None, choices=("auto", "plain", "warm"),
+                   help="importance sampling for the decisions: 'auto' (the default) plans a proposal from the "
+                        "start state and re-plans each run from its own (plain sampling where plain weights are "
+                        "fine; saddlepath.auto); 'plain': the paper's plain estimator; no value or 'warm': "
                         "warm-started open-loop proposals")
     p.add_argument("--defensive", type=float, default=None,
                    help="with --importance or --tracking: share of the paths drawn from the plain law (default 0.1)")

@@ -31,6 +31,7 @@ from .estimator import check_state, engine_options, get_estimator
 from .game import Game
 from .importance import Proposal, WarmStart, degenerate_runs, plain_fallback
 from .policies import Player, Policy, Zero, as_policy
+from .replan import AutoLoop, Replanner
 from .rollout import EngineOptions, bridge_crossing_probability, dtype_of
 from .stats import wilson_interval
 
@@ -67,6 +68,11 @@ class Rollouts:
     agent_noise_energy: np.ndarray | None = None
     #: ∫ tr Var[v̂] dt: the same for ``adversary_energy``
     adversary_noise_energy: np.ndarray | None = None
+    #: (runs, steps) bool: the run's proposal was re-planned before this decision (``importance="auto"``)
+    replanned: np.ndarray | None = None
+    #: (runs, steps) seconds spent re-planning before this decision (a batched call's time split
+    #: over the runs it re-planned)
+    plan_seconds: np.ndarray | None = None
 
     def __post_init__(self):
         nan = np.full(int(self.runs), np.nan)
@@ -74,6 +80,11 @@ class Rollouts:
             self.agent_noise_energy = nan.copy()
         if self.adversary_noise_energy is None:
             self.adversary_noise_energy = nan.copy()
+        steps = self.ess.shape[1] if np.ndim(self.ess) == 2 else 0
+        if self.replanned is None:
+            self.replanned = np.zeros((int(self.runs), steps), bool)
+        if self.plan_seconds is None:
+            self.plan_seconds = np.zeros((int(self.runs), steps))
 
     @property
     def failure_probability(self) -> float:
@@ -104,6 +115,7 @@ class Rollouts:
                     mean_agent_noise_energy=_num(np.mean(self.agent_noise_energy)) if self.runs else None,
                     mean_adversary_noise_energy=_num(np.mean(self.adversary_noise_energy)) if self.runs else None,
                     median_ess=float(np.nanmedian(self.ess)) if np.isfinite(self.ess).any() else float("nan"),
+                    replans=int(np.sum(self.replanned)), replan_seconds=float(np.sum(self.plan_seconds)),
                     seconds=self.seconds, seconds_per_run=self.seconds / max(self.runs, 1), **self.extra)
 
     def run_records(self) -> list[dict]:
@@ -117,6 +129,8 @@ class Rollouts:
                             agent_noise_energy=_num(self.agent_noise_energy[i]),
                             adversary_noise_energy=_num(self.adversary_noise_energy[i]),
                             trajectory=_trim(self.trajectories[i]).tolist(),
+                            replans=np.nonzero(self.replanned[i])[0].tolist(),
+                            plan_seconds=round(float(np.sum(self.plan_seconds[i])), 4),
                             ess=[None if not np.isfinite(e) else round(float(e), 2) for e in self.ess[i]]))
         return out
 
@@ -130,7 +144,8 @@ class Rollouts:
                         agent_cost=cat("agent_cost"), adversary_energy=cat("adversary_energy"),
                         game_cost=cat("game_cost"), ess=cat("ess"), seconds=sum(p.seconds for p in parts),
                         extra=first.extra, agent_noise_energy=cat("agent_noise_energy"),
-                        adversary_noise_energy=cat("adversary_noise_energy"))
+                        adversary_noise_energy=cat("adversary_noise_energy"), replanned=cat("replanned"),
+                        plan_seconds=cat("plan_seconds"))
 
     @staticmethod
     def from_records(records: Sequence[dict], meta: dict, steps: int, n: int) -> Rollouts:
@@ -138,7 +153,13 @@ class Rollouts:
         n_records = len(records)
         traj = np.zeros((n_records, steps + 1, n), np.float32)
         ess = np.full((n_records, steps), np.nan)
+        replanned = np.zeros((n_records, steps), bool)
+        plan_seconds = np.zeros((n_records, steps))
         for i, r in enumerate(records):
+            replans = [int(k) for k in r.get("replans", ())]
+            replanned[i, replans] = True
+            if replans:  # the run's planning time, spread over its re-plans
+                plan_seconds[i, replans] = float(r.get("plan_seconds", 0.0)) / len(replans)
             tr = np.asarray(r["trajectory"], np.float32)
             traj[i, : len(tr)] = tr
             traj[i, len(tr):] = tr[-1]
@@ -154,7 +175,8 @@ class Rollouts:
                         adversary_energy=get("adversary_energy").astype(float),
                         game_cost=get("game_cost").astype(float), ess=ess,
                         seconds=float(meta.get("seconds", float("nan"))),
-                        agent_noise_energy=opt("agent_noise_energy"), adversary_noise_energy=opt("adversary_noise_energy"))
+                        agent_noise_energy=opt("agent_noise_energy"), adversary_noise_energy=opt("adversary_noise_energy"),
+                        replanned=replanned, plan_seconds=plan_seconds)
 
 
 def _num(v) -> float | None:
@@ -174,7 +196,7 @@ def _policy_name(p) -> str:
 
 def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int = 0, agent="saddle",
              adversary="saddle", *, options: EngineOptions | None = None, bridge: bool | None = None,
-             dtype: str | None = None, batch: int | None = None, importance=False, progress: bool = True,
+             dtype: str | None = None, batch: int | None = None, importance="auto", progress: bool = True,
              on_batch: Callable | None = None, skip: Sequence[int] = ()) -> Rollouts:
     """Play the game ``runs`` times from ``x0`` with online path-integral decisions.
 
@@ -194,13 +216,15 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         (with ``options``, a shortcut that disagrees with it is a ``ValueError``).
     batch: runs advanced together per compiled step (default: all, capped so
         that ``batch × samples <= 2·10⁶`` paths).
-    importance: ``"auto"`` (or a :class:`~saddlepath.auto.AutoImportance`): the proposal
-        :func:`saddlepath.auto.auto_proposal` plans once from ``x0`` (for the unaware agent, in its
-        single-agent game), or the plain estimator where plain weights are not degenerate, where
-        planning fails (with a ``RuntimeWarning``) or where the plan is no better; what it chose is in
-        ``extra["auto"]``.  Or warm-started importance sampling (:mod:`saddlepath.importance`): ``True`` for the
-        default :class:`~saddlepath.importance.WarmStart` (step 0.5, defensive share
-        :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings; or one fixed
+    importance: ``"auto"`` (the default, or an :class:`~saddlepath.auto.AutoImportance`): the
+        proposal :func:`saddlepath.auto.auto_proposal` plans from ``x0`` (for the unaware agent, in
+        its single-agent game), re-planned per run from its own state (:mod:`saddlepath.replan`;
+        ``replanned`` and ``plan_seconds`` record it), or the plain estimator where plain weights are
+        fine, where planning fails (with a ``RuntimeWarning``) or where the plan is no better; what it
+        chose is in ``extra["auto"]``.  ``False``: the paper's plain estimator.  Or warm-started
+        importance sampling (:mod:`saddlepath.importance`): ``True`` for the default
+        :class:`~saddlepath.importance.WarmStart` (step 0.5, defensive share :data:`DEFAULT_DEFENSIVE`),
+        or a ``WarmStart`` with your settings; or one fixed
         :class:`~saddlepath.importance.Proposal` used at every decision of every run (a
         state-feedback law defined everywhere, e.g. :func:`saddlepath.action.tracking_proposal`;
         if the proposal's ``fallback`` is set, a decision whose ESS falls below its ``min_ess`` is
@@ -228,6 +252,8 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
     parts = []
     t_all = time.perf_counter()
     auto = None
+    if isinstance(importance, AutoImportance) and not (agent.needs_estimate or adversary.needs_estimate):
+        importance = None  # fixed policies on both seats: no decision to sample for
     if isinstance(importance, AutoImportance):
         importance, auto = _auto_proposal(game, x0, opts, seed, agent, importance) if todo else (None, None)
     bar = _progress(progress, total=len(todo) * game.steps, desc=f"{game.name}: {len(todo)} runs")
@@ -290,21 +316,24 @@ def warm_start_of(importance):
         return WarmStart(defensive=DEFAULT_DEFENSIVE)
     if isinstance(importance, str) and importance == "auto":
         return AutoImportance()
-    if isinstance(importance, WarmStart | Proposal | AutoImportance):
+    if isinstance(importance, WarmStart | Proposal | AutoImportance | AutoLoop):
         return importance
     raise TypeError("importance must be a bool, \"auto\", a saddlepath.importance.WarmStart or a fixed Proposal, "
                     f"got {importance!r}")
 
 
 def _auto_proposal(game: Game, x0, opts: EngineOptions, seed: int, agent: Policy, settings: AutoImportance):
-    """``importance="auto"``: the proposal planned once from the start (for the unaware agent, in its own
-    single-agent game, whose weights its decisions read), used without fallback at every decision."""
+    """``importance="auto"``: the proposal planned from the start (for the unaware agent, in its own
+    single-agent game, whose weights its decisions read), used without fallback, each run re-planning
+    its own copy (:mod:`saddlepath.replan`) unless ``settings.replan`` is off."""
     plan_game = game.without_adversary() if agent.ess_key == "ess_unaware" else game
     plan = auto_proposal(plan_game, x0, 0, opts=opts, seed=seed, settings=settings)
     for note in plan.warnings:
         warnings.warn(note, RuntimeWarning, stacklevel=3)
-    prop = None if plan.proposal is None else dataclasses.replace(plan.proposal, fallback=False)
-    return prop, plan
+    if plan.proposal is None:
+        return None, plan
+    plan.proposal = dataclasses.replace(plan.proposal, fallback=False)
+    return (AutoLoop(plan_game, settings, plan) if settings.replan else plan.proposal), plan
 
 
 def _estimator_kwargs(agent: Policy, adversary: Policy) -> dict:
@@ -389,13 +418,21 @@ class _Decisions:
         self.est = est
         self.warm = self.warm_state = self.fixed = self.proposal = None
         self.fallbacks = np.zeros(slots, int)
+        self.replanner = None
+        self.samples = samples
         if importance is None or est is None:
             return
         needs = _estimator_kwargs(agent, adversary)
-        if isinstance(importance, Proposal):
+        if isinstance(importance, AutoLoop):
+            self.replanner = Replanner(importance, slots, opts, agent.ess_key)
+            self.fixed = get_estimator(game, slots, samples, opts, **needs, proposal=True,
+                                       defensive=float(importance.proposal.defensive), tracking=True)
+            self.ess_key = agent.ess_key
+        elif isinstance(importance, Proposal):
             self.proposal = importance
             self.fixed = get_estimator(game, slots, samples, opts, **needs, proposal=True,
-                                       feedback=importance.feedback, defensive=float(importance.defensive))
+                                       feedback=importance.feedback, defensive=float(importance.defensive),
+                                       tracking=importance.tracking)
             seq = importance.sequence(game, 0)
             self.fixed_alpha = jnp.asarray(np.broadcast_to(seq, (slots,) + seq.shape), float_dtype)
             self.min_ess = float(importance.min_ess)
@@ -416,6 +453,14 @@ class _Decisions:
             full, self.warm_state = self.warm.decide(self.warm_state, x, step, run_ids, alive, key)
             self.fallbacks += np.asarray(full["fallback"], int)
             return {name: jnp.asarray(full[name]) for name in _RES_KEYS if name in full}
+        if self.replanner is not None:
+            check_key = sprandom.derive_key(int(key), sprandom.Stream.AUTO_REFINE, 1 << 20)
+            self.replanner.maybe_replan(np.asarray(x), step, np.asarray(alive), np.asarray(run_ids), key, self.samples,
+                                        lambda tables: jax.device_get(self.fixed(x, step, run_ids, alive, check_key,
+                                                                                 tables)))
+            full = self.fixed(x, step, run_ids, alive, key, self.replanner.alpha())
+            self.replanner.observe(np.asarray(x), step, np.asarray(full[self.ess_key]), np.asarray(alive), self.samples)
+            return {name: full[name] for name in _RES_KEYS if name in full}
         if self.fixed is not None:
             full = self.fixed(x, step, run_ids, alive, key, self.fixed_alpha)
             picked = {name: full[name] for name in _RES_KEYS if name in full}
@@ -511,7 +556,9 @@ def simulate_runs(game: Game, x0, run_ids: Sequence[int], samples: int, seed: in
                     game_cost=(agent_cost - adv)[sl], ess=ess[sl], seconds=seconds,
                     extra=dict(compile_seconds=compile_seconds, importance=decide.sampled,
                                fallbacks=decide.fallbacks[sl].tolist() if decide.sampled else None),
-                    agent_noise_energy=u_noise[sl], adversary_noise_energy=v_noise[sl])
+                    agent_noise_energy=u_noise[sl], adversary_noise_energy=v_noise[sl],
+                    replanned=None if decide.replanner is None else decide.replanner.replanned[sl],
+                    plan_seconds=None if decide.replanner is None else decide.replanner.plan_seconds[sl])
 
 
 def _check_finite(game: Game, host: dict, live: np.ndarray, ids: np.ndarray, step: int, x) -> None:

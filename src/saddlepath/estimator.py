@@ -32,7 +32,17 @@ import numpy as np
 from . import random as sprandom
 from .checks import check_count
 from .game import Game
-from .rollout import EngineOptions, batch_limit, build_rollout, compiler_options, device_count, dtype_of, padded_paths, placement
+from .rollout import (
+    EngineOptions,
+    batch_limit,
+    build_rollout,
+    compiler_options,
+    device_count,
+    dtype_of,
+    padded_paths,
+    placement,
+    tracking_width,
+)
 from .weights import (
     DEGENERATE_ESS,
     batch_paths,
@@ -139,7 +149,7 @@ def _estimates(cost, log_lr, exited, valid, eps0, lam, gains: list) -> tuple:
 
 def _estimate_fn(game: Game, runs: int, samples: int, padded: int, opts: EngineOptions, rollout: Callable, *,
                  n_plain: int, proposal: bool, feedback: Callable | None, per_path: bool, lam: float,
-                 lam_unaware: float | None, gather) -> Callable:
+                 lam_unaware: float | None, gather, tracking: bool = False) -> Callable:
     """The function an :class:`Estimator` compiles: ``run(packed, alpha) -> dict`` of per-run arrays."""
     dtype = dtype_of(opts.dtype)
     noise_dim = game.k
@@ -171,7 +181,7 @@ def _estimate_fn(game: Game, runs: int, samples: int, padded: int, opts: EngineO
         eps0 = jnp.stack([path_rows[5 + j][real] for j in range(noise_dim)], axis=-1).reshape(runs, samples, noise_dim)
         t = jnp.asarray(t0, dtype) + jnp.asarray(k0, dtype) * jnp.asarray(dt, dtype)
         if proposal:
-            a0 = first_step_drift(alpha, k0, x, t, feedback, game.steps, dtype)
+            a0 = first_step_drift(alpha, k0, x, t, feedback, game.steps, dtype, tracking)
             eps0 = noise_in_plain_units(eps0, coef[real].reshape(runs, samples), a0, sqrt_dt)
         A_u, A_v, A_unaware = jax.vmap(gains, in_axes=(0, None))(x, t)
         log_xi, rel_se, ess, m, ((u, u_se), (v, v_se)), (p_fail, p_fail_se) = _estimates(
@@ -184,9 +194,9 @@ def _estimate_fn(game: Game, runs: int, samples: int, padded: int, opts: EngineO
             ok = valid_rs & finite
             res.update(logw=jnp.where(ok, -cost / lam + log_lr, -jnp.inf), log_lr=log_lr, exited=exited)
         if lam_unaware is not None:
-            _, _, ess_u, _, ((u_u, u_u_se),), _ = _estimates(cost, log_lr, exited, valid_rs, eps0, lam_unaware,
-                                                             [A_unaware])
-            res.update(u_unaware=u_u, u_unaware_se=u_u_se, ess_unaware=ess_u)
+            log_xi_u, _, ess_u, _, ((u_u, u_u_se),), _ = _estimates(cost, log_lr, exited, valid_rs, eps0, lam_unaware,
+                                                                    [A_unaware])
+            res.update(u_unaware=u_u, u_unaware_se=u_u_se, ess_unaware=ess_u, log_xi_unaware=log_xi_u)
         return res
 
     return run
@@ -208,6 +218,9 @@ class Estimator:
     With ``per_path=True`` (or a proposal) the output also holds each path's ``logw`` (``−inf``
     for invalid or non-finite paths) and ``exited`` flag, ``(R, samples)``: what
     :func:`saddlepath.calibrate_eta` reweights in ``η``.
+    With ``tracking=True`` ``alpha`` holds one tracking table per run, ``(R, N,
+    tracking_width(game))`` (:func:`saddlepath.rollout.tracking_drift`): per-run affine feedback
+    that is data, so a new plan reuses the compiled estimator.
 
     A batch of more paths than ``EngineOptions.batch_limit`` per device is run as
     a sequence of compiled calls on ``runs_per_call`` whole runs each: every run's
@@ -216,7 +229,7 @@ class Estimator:
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
                  unaware: bool = False, proposal: bool = False, feedback: Callable | None = None,
-                 defensive: float = 0.0, per_path: bool = False):
+                 defensive: float = 0.0, per_path: bool = False, tracking: bool = False):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
         n_plain = defensive_count(samples, defensive)
         self.defensive = float(defensive)
@@ -226,18 +239,20 @@ class Estimator:
         self._placement = placement(opts)
         self.runs_per_call = _runs_per_call(runs, samples, opts)
         self.paths = padded_paths(self.runs_per_call * samples, opts)
-        self.proposal = bool(proposal or feedback is not None)
-        rollout = build_rollout(game, self.paths, opts, proposal=self.proposal, feedback=feedback)
+        self.proposal = bool(proposal or feedback is not None or tracking)
+        self.tracking = bool(tracking)
+        rollout = build_rollout(game, self.paths, opts, proposal=self.proposal, feedback=feedback, tracking=tracking)
         gather = self._placement if device_count(opts) > 1 else None
         self._np_dtype = np.dtype(dtype)
         run = _estimate_fn(game, self.runs_per_call, samples, self.paths, opts, rollout, n_plain=n_plain,
                            proposal=self.proposal, feedback=feedback, per_path=per_path, lam=self.lam,
-                           lam_unaware=self.lam_unaware, gather=gather)
+                           lam_unaware=self.lam_unaware, gather=gather, tracking=self.tracking)
         # all per-call inputs travel as one packed uint32 vector, placed (replicated over the
         # devices) by the jit itself: separate numpy arguments of a multi-device executable each
         # take JAX's slower Python path before the loops start
         self._run = jax.jit(run, in_shardings=self._placement, compiler_options=compiler_options(opts))
-        self.zero_alpha = jax.device_put(jnp.zeros((runs, game.steps, game.k), dtype) if self.proposal
+        width = tracking_width(game) if tracking else game.k
+        self.zero_alpha = jax.device_put(jnp.zeros((runs, game.steps, width), dtype) if self.proposal
                                          else jnp.zeros((1, 1, game.k), dtype), self._placement)
 
     def _call(self, x, k0, run_ids, active, key, alpha):
@@ -297,13 +312,13 @@ _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 def get_estimator(game: Game, runs: int, samples: int, opts: EngineOptions, unaware: bool = False,
                   proposal: bool = False, feedback: Callable | None = None, defensive: float = 0.0,
-                  per_path: bool = False) -> Estimator:
+                  per_path: bool = False, tracking: bool = False) -> Estimator:
     """The cached :class:`Estimator` for these settings (compiled once per process)."""
     per_game = _CACHE.setdefault(game, {})
-    key = (runs, samples, opts, unaware, proposal, feedback, float(defensive), bool(per_path))
+    key = (runs, samples, opts, unaware, proposal, feedback, float(defensive), bool(per_path), bool(tracking))
     if key not in per_game:
         per_game[key] = Estimator(game, runs, samples, opts, unaware=unaware, proposal=proposal, feedback=feedback,
-                                  defensive=defensive, per_path=per_path)
+                                  defensive=defensive, per_path=per_path, tracking=tracking)
     return per_game[key]
 
 

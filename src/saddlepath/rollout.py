@@ -49,7 +49,8 @@ from .game import Game
 from .soa import soa_vmap
 
 __all__ = ["EngineOptions", "RolloutOutput", "batch_limit", "build_rollout", "bridge_crossing_probability",
-           "compiler_options", "device_count", "dtype_of", "padded_paths", "placement"]
+           "compiler_options", "device_count", "dtype_of", "padded_paths", "placement", "tracking_drift",
+           "tracking_width"]
 
 
 @dataclass(frozen=True)
@@ -273,7 +274,7 @@ class _PathKernel:
     constants, the options) and the pieces of its loop, traced in this order per step."""
 
     def __init__(self, game: Game, opts: EngineOptions, dtype, devices: int, local_paths: int, proposal: bool,
-                 feedback: Callable | None, groups: int):
+                 feedback: Callable | None, groups: int, tracking: bool = False):
         self.dtype = dtype
         self.devices = devices
         self.steps, self.noise_dim = game.steps, game.k
@@ -283,6 +284,8 @@ class _PathKernel:
         self.bridge = opts.bridge and not game.bridge_is_trivial()
         self.sigma_const = game._Sigma_const  # Σ when it is constant, else None
         self.proposal = proposal
+        self.tracking = tracking
+        self.n = game.n
         self.groups = groups
         self.widths = _widths(local_paths, opts)
         self.unroll = max(1, int(opts.unroll))
@@ -335,7 +338,8 @@ class _PathKernel:
     def girsanov(self, x_next, state: PathState, x, t, step, eps, live, alpha, sigma_paths):
         """The proposal's drift added to the plain step and the Girsanov increment of the log
         likelihood ratio, ``log dP/dQ_α = −αᵀε√Δ − (c − ½)‖α‖²Δ``, for the running paths."""
-        alpha_paths = alpha[state.group, jnp.minimum(step, self.steps - 1)].astype(self.dtype).T  # (k, P)
+        row = alpha[state.group, jnp.minimum(step, self.steps - 1)].astype(self.dtype).T  # (width, P)
+        alpha_paths = tracking_drift(row, x, self.noise_dim, self.n) if self.tracking else row  # (k, P)
         if self.feedback is not None:
             alpha_paths = alpha_paths + self.feedback(x, t).astype(self.dtype)
         # α drift in the noise channel (scaled by the path's mixture coefficient) and its Girsanov log-weight
@@ -474,8 +478,26 @@ def _sharded(local: Callable, devices: int) -> Callable:
                          out_specs=(paths, paths, paths, paths, shared), check_vma=False)
 
 
+def tracking_width(game: Game) -> int:
+    """Columns of a tracking table's row: ``ᾱ_j`` (k), ``K_j`` (k·n, row-major), ``x̄_j`` (n)."""
+    return game.k * (1 + game.n) + game.n
+
+
+def tracking_drift(row, x, k: int, n: int):
+    """``α = ᾱ_j + K_j (x̄_j − x)`` from tracking-table rows ``(width, P)`` and states ``x (n, P)``:
+    ``(k, P)``, one multiply-add per gain entry (structure of arrays, as the engine's states)."""
+    dev = [row[k + k * n + i] - x[i] for i in range(n)]
+    out = []
+    for c in range(k):
+        acc = row[c]
+        for i in range(n):
+            acc = acc + row[k + c * n + i] * dev[i]
+        out.append(acc)
+    return jnp.stack(out)
+
+
 def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = False,
-                  feedback: Callable | None = None, accumulate: int = 0) -> Callable:
+                  feedback: Callable | None = None, accumulate: int = 0, tracking: bool = False) -> Callable:
     """Compile-ready rollout over ``paths`` paths (a multiple of the device count).
 
     Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha, group (P,), coef (P,))
@@ -490,6 +512,11 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     ``−∫αᵀdw + ½∫‖α‖²dt`` with ``dw = cαΔ + √Δ ε``.  Without a proposal ``alpha``,
     ``group`` and ``coef`` are ignored and the α terms are compiled out.
 
+    ``tracking=True`` (with ``proposal=True``): ``alpha`` is a tracking table ``(G, N,
+    tracking_width(game))`` and the drift is the tabulated affine feedback
+    ``ᾱ_j + K_j (x̄_j − x)`` (:func:`tracking_drift`) of the path's group: a new plan is new
+    table rows, not a new function to compile.
+
     ``accumulate=G`` (with ``proposal=True``) adds a per-path ``weight`` input and
     returns in ``RolloutOutput.sums`` the per-step sums, for each group ``g < G``,
     over the paths of the group still running at that step, of ``weight·ε``,
@@ -502,7 +529,9 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     groups = int(accumulate)
     if groups and not proposal:
         raise ValueError("accumulate needs proposal=True (the sums are per proposal group)")
-    kernel = _PathKernel(game, opts, dtype, devices, paths // devices, proposal, feedback, groups)
+    if tracking and not proposal:
+        raise ValueError("tracking needs proposal=True (the table is the proposal)")
+    kernel = _PathKernel(game, opts, dtype, devices, paths // devices, proposal, feedback, groups, tracking)
     fn = _sharded(kernel.run, devices)
 
     def rollout(x_start, alive0, ids, k0, key, alpha=None, group=None, coef=None, weight=None):

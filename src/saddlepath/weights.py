@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .game import Game
+from .rollout import tracking_drift
 
 __all__ = ["DEGENERATE_ESS", "weighted_stats", "weighted_probability", "defensive_count", "mixture_coef",
            "mixture_log_lr", "batch_paths", "control_gains", "first_step_drift", "noise_in_plain_units"]
@@ -153,11 +154,16 @@ def control_gains(game: Game) -> Callable:
     return gains
 
 
-def first_step_drift(alpha, k0, x, t, feedback: Callable | None, steps: int, dtype):
+def first_step_drift(alpha, k0, x, t, feedback: Callable | None, steps: int, dtype, tracking: bool = False):
     """Each run's proposal drift on the decision's first step, ``α⁰ = α[k0] (+ α_fb(x, t))``.
 
-    ``alpha (R, steps, noise_dim)`` absolute-indexed, ``x (R, n)``; returns ``(R, noise_dim)``."""
+    ``alpha (R, steps, noise_dim)`` absolute-indexed, ``x (R, n)``; returns ``(R, noise_dim)``.
+    With ``tracking`` the rows are tracking tables (:func:`saddlepath.rollout.tracking_drift`)."""
     a0 = alpha[:, jnp.minimum(k0, steps - 1)].astype(dtype)
+    if tracking:
+        n = x.shape[-1]
+        k = (a0.shape[-1] - n) // (1 + n)
+        a0 = tracking_drift(a0.T, x.astype(dtype).T, k, n).T
     if feedback is not None:  # the feedback part is evaluated at the decision's state
         a0 = a0 + jax.vmap(feedback, in_axes=(0, None))(x, t).astype(dtype)
     return a0

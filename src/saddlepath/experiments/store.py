@@ -132,6 +132,25 @@ class RunStore:
     def done(self, series: str) -> dict[int, dict]:
         return self._records.get(series, {})
 
+    def drop(self, names) -> list[str]:
+        """Remove the given series (runs and settings) from the store, rewriting it as one member:
+        for series superseded by new settings, whose runs stay in the repository's history."""
+        names = set(names) & (set(self._records) | set(self._meta))
+        if not names:
+            return []
+        self._prepare_write()
+        text = _whole_lines(gzip.decompress(self.path.read_bytes()).decode()) if self.path.exists() else ""
+        keep = [line for line in text.splitlines() if line.strip() and json.loads(line).get("series") not in names]
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        data = gzip.compress("".join(line + "\n" for line in keep).encode(), compresslevel=9, mtime=0)
+        tmp.write_bytes(data)
+        os.replace(tmp, self.path)
+        self._whole_bytes = len(data)
+        for name in names:
+            self._records.pop(name, None)
+            self._meta.pop(name, None)
+        return sorted(names)
+
     def check_meta(self, series: str, meta: dict, ignore: tuple[str, ...] = ()) -> None:
         """Record the settings of a series, or refuse to mix runs made with other settings (the keys
         in ``ignore`` excepted)."""

@@ -7,7 +7,7 @@ spreads the weight over many paths.  ``saddlepath.solve(game, x, t, proposal=...
 ``saddlepath.simulate(..., importance=...)`` use them; a proposal whose effective sample size
 falls below its ``min_ess`` is reported and (by default) replaced by the plain estimator.
 
-* :mod:`~saddlepath.importance.proposals` — :class:`OpenLoop`, :class:`FeedbackProposal`
+* :mod:`~saddlepath.importance.proposals` — :class:`OpenLoop`, :class:`FeedbackProposal`, :class:`TrackingProposal`
   (and the base :class:`Proposal` to write your own);
 * :mod:`~saddlepath.importance.solve` — :func:`solve_with_proposal`, one estimate;
 * :mod:`~saddlepath.importance.replay` — :func:`path_moments`, the replay kernel;
@@ -21,7 +21,7 @@ docs page ``docs/importance-sampling.md``.
 from __future__ import annotations
 
 from .fallback import degenerate_runs, merge_runs, plain_fallback
-from .proposals import FeedbackProposal, OpenLoop, Proposal, WarmState, as_proposal, check_feedback
+from .proposals import FeedbackProposal, OpenLoop, Proposal, TrackingProposal, WarmState, as_proposal, check_feedback
 from .replay import ReplayKernel, path_moments, replay_kernel
 from .solve import solve_with_proposal
 from .warm_start import WarmStart
@@ -30,6 +30,7 @@ __all__ = [
     "Proposal",
     "OpenLoop",
     "FeedbackProposal",
+    "TrackingProposal",
     "as_proposal",
     "check_feedback",
     "solve_with_proposal",

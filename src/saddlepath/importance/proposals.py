@@ -12,6 +12,7 @@ The first-step term of the u*, v* estimates gains the proposal's own first-step 
 
 * :class:`OpenLoop` — a time-indexed sequence ``α[j]``;
 * :class:`FeedbackProposal` — a state feedback ``α(x, t)`` (plus an optional open-loop part);
+* :class:`TrackingProposal` — tabulated affine feedback ``ᾱ_j + K_j (x̄_j − x)``, data to the engine;
 * :class:`WarmState` — the per-run sequences a :class:`~saddlepath.importance.WarmStart` carries.
 """
 
@@ -25,10 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..game import Game
-from ..rollout import EngineOptions
+from ..rollout import EngineOptions, tracking_drift, tracking_width
 from ..weights import DEGENERATE_ESS
 
-__all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "as_proposal", "check_feedback", "WarmState"]
+__all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "TrackingProposal", "as_proposal", "check_feedback",
+           "WarmState"]
 
 
 class Proposal:
@@ -54,6 +56,8 @@ class Proposal:
 
     #: state feedback ``α_fb(x, t) -> (noise_dim,)`` or None
     feedback: Callable | None = None
+    #: whether :meth:`sequence` is a tracking table (:class:`TrackingProposal`) rather than ``(N, k)`` drifts
+    tracking: ClassVar[bool] = False
 
     #: the name :meth:`describe` records (default: the class name)
     record_name: ClassVar[str | None] = None
@@ -157,6 +161,57 @@ class FeedbackProposal(Proposal):
         if self.alpha is None:
             return np.zeros((game.steps, game.k))
         return _resolve_sequence(self.alpha, self.start, game, k0)
+
+
+@dataclass(frozen=True, eq=False)
+class TrackingProposal(Proposal):
+    """Tabulated affine feedback ``α(x, t_j) = alpha[j] + gains[j] (nominal[j] − x)``: an open-loop
+    drift plus linear tracking of a nominal path (what :func:`saddlepath.action.tracking_proposal`
+    builds from the minimum-action path and its LQR gains).
+
+    ``alpha (N, k)``, ``gains (N, k, n)`` and ``nominal (N, n)`` are indexed by absolute step.
+    The engine evaluates the law from these tables (:func:`saddlepath.rollout.tracking_drift`), so
+    every tracking proposal of a game shares one compiled estimator, and a closed loop can give
+    each run its own plan and re-plan it without compiling anything."""
+
+    #: the name results files record (as :class:`FeedbackProposal`'s: stored experiments compare it)
+    record_name: ClassVar[str | None] = "Feedback"
+    tracking: ClassVar[bool] = True
+
+    alpha: Any
+    gains: Any
+    nominal: Any
+    min_ess: float = DEGENERATE_ESS
+    fallback: bool = True
+    defensive: float = 0.0
+    label: str = ""  #: a description for results files
+
+    def __post_init__(self):
+        a, K, xb = (np.asarray(v, float) for v in (self.alpha, self.gains, self.nominal))
+        if a.ndim != 2 or K.shape != a.shape + (xb.shape[-1],) or xb.shape != (a.shape[0], K.shape[-1]):
+            raise ValueError(f"a tracking proposal needs alpha (N, k), gains (N, k, n) and nominal (N, n); got "
+                             f"{a.shape}, {K.shape}, {xb.shape}")
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(K)) and np.all(np.isfinite(xb))):
+            raise ValueError("the tracking proposal's tables have non-finite entries")
+        for name, v in (("alpha", a), ("gains", K), ("nominal", xb)):
+            object.__setattr__(self, name, v)
+
+    def sequence(self, game: Game, k0: int) -> np.ndarray:
+        """The packed tracking table ``(N, tracking_width(game))``: ``[alpha | gains | nominal]`` per step."""
+        N, k, n = game.steps, game.k, game.n
+        if self.alpha.shape != (N, k) or self.gains.shape != (N, k, n):
+            raise ValueError(f"the tracking proposal's tables are for {self.alpha.shape[0]} steps, "
+                             f"{self.alpha.shape[1]} noise and {self.gains.shape[2]} state dimensions; the game "
+                             f"has N={N}, k={k}, n={n}")
+        table = np.concatenate([self.alpha, self.gains.reshape(N, k * n), self.nominal], axis=1)
+        assert table.shape[1] == tracking_width(game)
+        return table
+
+    def drift(self, x, t_index: int) -> np.ndarray:
+        """The drift at state ``x (n,)`` on step ``t_index`` (for inspection; the engine computes its own)."""
+        row = np.concatenate([self.alpha[t_index], self.gains[t_index].reshape(-1), self.nominal[t_index]])
+        x = np.asarray(x, float)
+        return np.asarray(tracking_drift(row[:, None], x[:, None], self.alpha.shape[1], x.shape[0]))[:, 0]
 
 
 @dataclass

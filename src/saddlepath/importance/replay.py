@@ -46,7 +46,7 @@ class ReplayKernel:
     diagnostics."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
-                 defensive: float = 0.0, feedback: Callable | None = None):
+                 defensive: float = 0.0, feedback: Callable | None = None, tracking: bool = False):
         self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
         self.n_plain = defensive_count(samples, defensive)
         self.dtype = dtype_of(opts.dtype)
@@ -54,9 +54,11 @@ class ReplayKernel:
         self.padded = padded_paths(self.paths, opts)
         self.replay = int(replay)
         self.feedback = feedback
+        self.tracking = bool(tracking)
         self.lam = float(game.lam)
-        self._rollout = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback)
-        self._replayer = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, accumulate=runs)
+        self._rollout = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, tracking=tracking)
+        self._replayer = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, accumulate=runs,
+                                       tracking=tracking)
         self._gains = control_gains(game)
         co = compiler_options(opts)
         self.weights = jax.jit(self._weights, compiler_options=co)
@@ -78,7 +80,7 @@ class ReplayKernel:
         ESS and u* standard errors would be (see :func:`path_moments`)."""
         game, R, S, dtype = self.game, self.runs, self.samples, self.dtype
         noise_dim = game.k
-        a0 = first_step_drift(alpha, k0, x, t, self.feedback, game.steps, dtype)
+        a0 = first_step_drift(alpha, k0, x, t, self.feedback, game.steps, dtype, self.tracking)
         eps0 = noise_in_plain_units(sprandom.normals(key, ids.reshape(-1), k0, noise_dim, dtype).reshape(R, S, noise_dim),
                                     coef, a0, float(np.sqrt(float(game.dt))))
         m = jnp.einsum("rs,rsk->rk", p, eps0)
@@ -148,18 +150,18 @@ _KERNELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def replay_kernel(game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
-                  defensive: float = 0.0, feedback: Callable | None = None) -> ReplayKernel:
+                  defensive: float = 0.0, feedback: Callable | None = None, tracking: bool = False) -> ReplayKernel:
     """The cached :class:`ReplayKernel` for these settings (compiled once per process)."""
     per_game = _KERNELS.setdefault(game, {})
-    key = (runs, samples, opts, int(replay), float(defensive), feedback)
+    key = (runs, samples, opts, int(replay), float(defensive), feedback, bool(tracking))
     if key not in per_game:
-        per_game[key] = ReplayKernel(game, runs, samples, opts, replay, defensive, feedback)
+        per_game[key] = ReplayKernel(game, runs, samples, opts, replay, defensive, feedback, tracking)
     return per_game[key]
 
 
 def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: int,
                  opts: EngineOptions = EngineOptions(), replay: int = 1024, logw=None, log_lr=None,
-                 defensive: float = 0.0, feedback: Callable | None = None) -> dict:
+                 defensive: float = 0.0, feedback: Callable | None = None, tracking: bool = False) -> dict:
     """Weighted noise moments and diagnostics of one batch (what :class:`~saddlepath.importance.WarmStart` uses).
 
     Arguments as for an :class:`~saddlepath.estimator.Estimator` call (``x (R, n)``,
@@ -187,11 +189,12 @@ def path_moments(game: Game, x, k0: int, run_ids, active, key, alpha, samples: i
 
     ``logw`` and ``log_lr`` (``(R, samples)``: per-path ``−S/λ + log dP/dQ``, ``−inf`` for
     invalid paths, and ``log dP/dQ``) skip the rerun of the engine when the caller has them.
-    ``feedback`` is the state-feedback part of the proposal the paths were drawn with (if any).
+    ``feedback`` is the state-feedback part of the proposal the paths were drawn with (if any);
+    ``tracking``: ``alpha`` holds tracking tables (the noise sums ``num`` are still ``(R, N, k)``).
     """
     x = jnp.asarray(np.atleast_2d(np.asarray(x, float)))
     R = x.shape[0]
-    kernel = replay_kernel(game, R, int(samples), opts, replay, defensive, feedback)
+    kernel = replay_kernel(game, R, int(samples), opts, replay, defensive, feedback, tracking)
     dtype = kernel.dtype
     args = (x, jnp.int32(k0), jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active, bool), jnp.uint32(key),
             jnp.asarray(alpha, dtype))

@@ -37,7 +37,8 @@ def solve_with_proposal(game: Game, x: np.ndarray, k0: int, samples: int, opts: 
         check_feedback(game, fb, x, t)
     t_start = time.perf_counter()
     defensive_count(int(samples), prop.defensive)  # validates
-    est = get_estimator(game, 1, int(samples), opts, proposal=True, feedback=fb, defensive=float(prop.defensive))
+    est = get_estimator(game, 1, int(samples), opts, proposal=True, feedback=fb, defensive=float(prop.defensive),
+                        tracking=prop.tracking)
     one_run = (jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32))
     res = est(*one_run, jnp.ones(1, bool), key, jnp.asarray(seq[None], dtype_of(opts.dtype)))
     res = jax.device_get(res)

@@ -26,7 +26,7 @@ import numpy as np
 from .. import random as sprandom
 from ..estimator import get_estimator
 from ..game import Game
-from ..rollout import EngineOptions, dtype_of
+from ..rollout import EngineOptions, dtype_of, tracking_width
 from ..weights import DEGENERATE_ESS, defensive_count
 from .fallback import degenerate_runs, plain_fallback
 from .proposals import Proposal, WarmState
@@ -115,6 +115,8 @@ class WarmStart:
                              f"start's ({self.defensive:g}): pass WarmStart(defensive={proposal.defensive:g}, ...)")
         self.proposal = proposal
         self.feedback = None if proposal is None else proposal.feedback
+        #: the proposal is a tracking table: the updates learn its open-loop columns, the gains stay
+        self.tracking = proposal is not None and proposal.tracking
 
     def describe(self) -> dict:
         """The settings, for results files."""
@@ -131,7 +133,7 @@ class WarmStart:
              k0: int = 0, alpha=None, unaware: bool = False) -> WarmState:
         """A fresh state for ``runs`` runs: zero proposals (the plain estimator) unless ``alpha`` is given
         (``(N, k)`` for all runs or ``(R, N, k)``, absolute-indexed)."""
-        a = np.zeros((runs, game.steps, game.k))
+        a = np.zeros((runs, game.steps, tracking_width(game) if self.tracking else game.k))
         if alpha is not None:
             a[:] = np.asarray(alpha, float)
         elif self.proposal is not None:
@@ -152,6 +154,13 @@ class WarmStart:
 
     # ------------------------------------------------------------ update
     def _apply(self, state: WarmState, mom: dict, k0: int, active, step: float | None = None) -> np.ndarray:
+        if self.tracking:  # the open-loop columns of the tables (the first k) are what is learnt
+            k = state.game.k
+            a = self._apply_open_loop(dataclasses.replace(state, alpha=state.alpha[..., :k]), mom, k0, active, step)
+            return np.concatenate([a, state.alpha[..., k:]], axis=-1)
+        return self._apply_open_loop(state, mom, k0, active, step)
+
+    def _apply_open_loop(self, state: WarmState, mom: dict, k0: int, active, step: float | None) -> np.ndarray:
         num, den = mom["num"].astype(float), mom["den"].astype(float)
         dc = mom["dc"].astype(float) if "dc" in mom else den
         if self.smooth:
@@ -193,7 +202,7 @@ class WarmStart:
         per_path = res is not None and "logw" in res and "log_lr" in res
         mom = path_moments(state.game, x, k0, run_ids, active, key, a_used, state.samples, state.opts, self.replay,
                            logw=res["logw"] if per_path else None, log_lr=res["log_lr"] if per_path else None,
-                           defensive=self.defensive, feedback=self.feedback)
+                           defensive=self.defensive, feedback=self.feedback, tracking=self.tracking)
         new_alpha = self._apply(dataclasses.replace(state, alpha=a_used), mom, int(k0), active)
         entry = dict(k=int(k0), ess=mom["ess"], ess_plain=mom["ess_plain"], u_se=mom["u_se"],
                      u_se_plain=mom["u_se_plain"], distinct=mom["distinct"], replay_mismatch=mom["replay_mismatch"])
@@ -217,7 +226,7 @@ class WarmStart:
         for it in range(iterations):
             key_it = sprandom.derive_key(int(key), stream, it)
             mom = path_moments(state.game, x, k0, run_ids, active, key_it, a, samples, state.opts, self.replay,
-                               defensive=self.defensive, feedback=self.feedback)
+                               defensive=self.defensive, feedback=self.feedback, tracking=self.tracking)
             a = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active, step)
             essl.append(mom["ess"])
             essp.append(mom["ess_plain"])
@@ -225,28 +234,32 @@ class WarmStart:
         return dataclasses.replace(state, alpha=a, history=state.history + [entry])
 
     def refine_best(self, state: WarmState, x, k0: int, run_ids, active, key, iterations: int, samples: int,
-                    stream: int) -> tuple[WarmState, np.ndarray]:
+                    stream: int) -> tuple[WarmState, np.ndarray, np.ndarray]:
         """``iterations`` cross-entropy steps at one state, each from ``samples`` fresh paths, as a line
         search: a step whose sample has a lower ESS than the best iterate's is retried from the best
         one at half the step (an update learnt from a handful of paths can overshoot).  Returns the
-        state holding, per run, the iterate with the highest ESS, and the ESS of each iterate
-        ``(iterations, R)``."""
+        state holding, per run, the iterate with the highest ESS, the ESS of each iterate
+        ``(iterations, R)`` and, from the same samples, what the plain estimator's ESS would be
+        (``ess_plain`` of :func:`~saddlepath.importance.path_moments`)."""
         a = np.asarray(state.alpha, float)
         best, direction = a.copy(), np.zeros_like(a)
-        best_ess, step, history = np.full(state.runs, -np.inf), np.ones(state.runs), []
+        best_ess, step, history, plain = np.full(state.runs, -np.inf), np.ones(state.runs), [], []
         for it in range(int(iterations)):
             key_it = sprandom.derive_key(int(key), stream, it)
             mom = path_moments(state.game, x, k0, run_ids, active, key_it, a, samples, state.opts, self.replay,
-                               defensive=self.defensive, feedback=self.feedback)
+                               defensive=self.defensive, feedback=self.feedback, tracking=self.tracking)
             ess = np.nan_to_num(np.asarray(mom["ess"], float), nan=-np.inf)
             history.append(ess)
+            plain.append(np.asarray(mom["ess_plain"], float))
             better = ess > best_ess
             full_step = self._apply(dataclasses.replace(state, alpha=a), mom, int(k0), active, 1.0) - a
             best[better], direction[better] = a[better], full_step[better]
             best_ess = np.where(better, ess, best_ess)
             step = np.where(better, 1.0, step / 2)
             a = best + step[:, None, None] * direction
-        return dataclasses.replace(state, alpha=best), np.stack(history) if history else np.zeros((0, state.runs))
+        empty = np.zeros((0, state.runs))
+        return (dataclasses.replace(state, alpha=best), np.stack(history) if history else empty,
+                np.stack(plain) if plain else empty)
 
     # ------------------------------------------------------------ one decision
     def decide(self, state: WarmState, x, k0: int, run_ids, active, key) -> tuple[dict, WarmState]:
@@ -267,11 +280,11 @@ class WarmStart:
             state = dataclasses.replace(state, warmed=True)
         state = self.refine(state, x, k0, run_ids, active, key)
         est = get_estimator(game, R, state.samples, state.opts, unaware=state.unaware, proposal=True,
-                            feedback=self.feedback, defensive=self.defensive)
+                            feedback=self.feedback, defensive=self.defensive, tracking=self.tracking)
         res = jax.device_get(est(x, k0, run_ids, active, key, self.alpha(state)))
         bad = degenerate_runs(res, active_np, self.min_ess)
         a_used = state.alpha
-        if self.feedback is not None:
+        if self.feedback is not None or self.tracking:
             # with a feedback part the zero sequence is not the plain law: the plain estimator decides
             # for those runs, the update still learns from the batch drawn (consistent replay), and
             # their sequences restart from the proposal's below
@@ -290,6 +303,6 @@ class WarmStart:
         res["fallback"] = bad
         state = self.update(state, x, k0, run_ids, active, key, res=res, alpha=a_used)
         state.history[-1]["fallback"] = bad
-        if bad.any() and self.feedback is not None:
+        if bad.any() and (self.feedback is not None or self.tracking):
             state.alpha[bad] = self.proposal.sequence(game, k0)
         return res, self.shift(state)

@@ -1,0 +1,164 @@
+"""Re-planning in the closed loop: each run's tracking proposal, re-planned from where the run is.
+
+``simulate(..., importance="auto")`` plans one tracking proposal from the start state
+(:func:`saddlepath.auto.auto_proposal`) and gives every run its own copy of its tables (a
+:class:`~saddlepath.importance.TrackingProposal` is data to the engine: nothing is compiled per
+plan).  A run is marked for a re-plan when its state leaves the plan's tube (a deviation from
+the nominal path larger than :attr:`~saddlepath.auto.AutoImportance.tube` times the start's
+distance to the boundary, on the safe set's coordinates) or a decision's ESS falls below
+:attr:`~saddlepath.auto.AutoImportance.replan_ess_fraction` of its paths.  Every
+:attr:`~saddlepath.auto.AutoImportance.replan_every` steps the marked runs are re-planned
+together by the compiled batched planner (:func:`saddlepath.planner.plan_batch`): the minimum
+action from the run's ``(x, t)``, warm-started from its previous drift (absolute-indexed, so the
+shift in time is the start step), with the game's scales at that state (:func:`~saddlepath.auto.auto_scales`),
+and the LQR gains along the new path, then :attr:`~saddlepath.auto.AutoImportance.replan_refine`
+cross-entropy steps of each new plan at the decision's sample size (the Laplace plan alone misses
+the exit's pull, which those steps learn, as at the start).  A run keeps its new plan only where
+on the same fresh noise at its state, it has both the higher ESS and no lower estimate of ``log ξ``
+than the plan it has (see :meth:`Replanner.maybe_replan`); a run whose planning fails keeps its plan.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import random as sprandom
+from .auto import AutoImportance, AutoPlan, auto_scales
+from .game import Game
+from .importance import WarmStart
+from .planner import BatchPlan, plan_batch
+from .rollout import EngineOptions, dtype_of
+
+__all__ = ["AutoLoop", "Replanner", "packed_tables"]
+
+
+def packed_tables(plan: BatchPlan, game: Game) -> np.ndarray:
+    """A batched plan's tracking tables ``(R, N, tracking_width(game))``, as the engine reads them."""
+    R, N = plan.alpha.shape[:2]
+    return np.concatenate([plan.alpha, plan.gains.reshape(R, N, game.k * game.n), plan.nominal], axis=2)
+
+
+@dataclass(frozen=True, eq=False)
+class AutoLoop:
+    """What ``simulate(..., importance="auto")`` hands each batch of runs: the game the plans are
+    made in (the unaware agent's own single-agent game), the settings and the start's plan."""
+
+    plan_game: Game
+    settings: AutoImportance
+    plan: AutoPlan
+
+    @property
+    def proposal(self):
+        return self.plan.proposal
+
+    def describe(self) -> dict:
+        return self.settings.describe()
+
+
+class Replanner:
+    """One batch's per-run tracking tables, and when and how they are re-planned (module notes)."""
+
+    def __init__(self, loop: AutoLoop, slots: int, opts: EngineOptions, ess_key: str = "ess"):
+        game, prop = loop.plan_game, loop.plan.proposal
+        self.game, self.settings, self.opts, self.dtype = game, loop.settings, opts, dtype_of(opts.dtype)
+        self.prototype = prop
+        self.ess_key = ess_key
+        self.log_xi_key = "log_xi_unaware" if ess_key == "ess_unaware" else "log_xi"
+        self.smooth = int(loop.plan.scales.get("smooth", 5))
+        table = prop.sequence(game, 0)
+        self.tables = np.repeat(table[None], slots, axis=0)
+        self.device_tables = jnp.asarray(self.tables, self.dtype)
+        self.defensive = float(prop.defensive)
+        self.coords = np.asarray(sorted(game.safe_set.coords), int)
+        self.radius = float(self.settings.tube) * float(loop.plan.scales["d0"])
+        self.ess_min = float(self.settings.replan_ess_fraction)
+        self.marked = np.zeros(slots, bool)
+        self.replanned = np.zeros((slots, game.steps), bool)
+        self.plan_seconds = np.zeros((slots, game.steps))
+        self.failed_plans = 0
+
+    def observe(self, x, step: int, ess, alive, samples: int) -> None:
+        """Mark the live runs whose state left the tube at this decision or whose ESS fell too low."""
+        n = self.game.n
+        nominal = self.tables[:, step, -n:]
+        dev = np.max(np.abs(np.asarray(x, float)[:, self.coords] - nominal[:, self.coords]), axis=1)
+        low = np.nan_to_num(np.asarray(ess, float), nan=np.inf) < self.ess_min * samples
+        self.marked |= np.asarray(alive, bool) & ((dev > self.radius) | low)
+
+    def maybe_replan(self, x, step: int, alive, run_ids, key, samples: int, estimate) -> None:
+        """At a checkpoint step, re-plan the marked live runs from their states: one batched planner
+        call, then a few cross-entropy steps of the new plans at the decision's sample size.  A run
+        keeps its new plan only where, on the same noise at its state (``estimate(tables)``: the
+        decision's estimator), it has the higher ESS *and* no lower estimate of ``log ξ``: a proposal
+        locked onto the quick-exit mode has near-equal weights (a high ESS) but misses the surviving
+        paths' weight, which its ``ξ`` estimate shows by many nats."""
+        every = int(self.settings.replan_every)
+        todo = self.marked & np.asarray(alive, bool)
+        if step == 0 or step % every or not todo.any() or step >= self.game.steps - 1:
+            return
+        t_start = time.perf_counter()
+        x = np.asarray(x, float)
+        planned, ok = self._plan(x, step, todo)
+        if ok.any():
+            candidate = self.tables.copy()
+            candidate[ok, step:] = planned[ok, step:]
+            refined, _ = self._refine(candidate, x, step, ok, run_ids, key, samples)
+            old, new = estimate(self.device_tables), estimate(jnp.asarray(refined, self.dtype))
+            better = ok & (np.asarray(new[self.ess_key]) > np.asarray(old[self.ess_key]))
+            better &= np.asarray(new[self.log_xi_key]) >= np.asarray(old[self.log_xi_key])
+            self.tables[better, step:] = refined[better, step:]
+            self.device_tables = jnp.asarray(self.tables, self.dtype)
+            self.replanned[better, step] = True
+        seconds = time.perf_counter() - t_start
+        self.plan_seconds[todo, step] = seconds / todo.sum()
+        self.failed_plans += int((todo & ~ok).sum())
+        self.marked &= ~todo
+
+    def _plan(self, x, step: int, todo) -> tuple[np.ndarray, np.ndarray]:
+        """The batched minimum action and gains from the marked runs' states: ``(tables (R, N, width),
+        ok (R,))`` with the unmarked runs' rows unchanged and not ok.  On an accelerator the marked runs
+        are planned in batches padded to a power of two (one compilation per size)."""
+        R = x.shape[0]
+        idx = np.nonzero(todo)[0]
+        # on a CPU the runs are planned one after another anyway: one compiled size (1) serves all
+        size = 1 if jax.default_backend() == "cpu" else min(R, 1 << int(np.ceil(np.log2(idx.size))))
+        tables, ok = self.tables.copy(), np.zeros(R, bool)
+        for lo in range(0, idx.size, size):
+            part = idx[lo:lo + size]
+            pad = np.concatenate([part, np.full(size - part.size, part[0])])
+            plan = self._plan_runs(x, step, pad)
+            tables[part] = packed_tables(plan, self.game)[: part.size]
+            ok[part] = plan.ok[: part.size]
+        return tables, ok
+
+    def _plan_runs(self, x, step: int, runs: np.ndarray) -> BatchPlan:
+        """One :func:`~saddlepath.planner.plan_batch` call for the given runs, each with its own scales."""
+        game = self.game
+        scales = [auto_scales(game, x[r], step) for r in runs]
+        pick = lambda key: np.array([sc[key] for sc in scales], float)  # noqa: E731
+        return plan_batch(game, x[runs], np.full(runs.size, step), self.tables[runs, :, :game.k], widths=pick("widths"),
+                          barriers=pick("barriers"), clearance=pick("clearance"), stiffness=pick("stiffness"),
+                          iterations=int(self.settings.replan_iterations))
+
+    def _refine(self, tables, x, step: int, active, run_ids, key, samples: int):
+        """Cross-entropy steps of the open-loop columns at each run's state (the start's smoothing);
+        returns the best iterate per run and its ESS."""
+        iterations = int(self.settings.replan_refine)
+        if not iterations:
+            return tables, np.full(tables.shape[0], np.inf)
+        warm = WarmStart(proposal=self.prototype, defensive=self.defensive, smooth=self.smooth)
+        state = warm.init(self.game, tables.shape[0], samples, self.opts, k0=step, alpha=tables)
+        xj = jnp.asarray(x, self.dtype)
+        key = sprandom.derive_key(int(key), sprandom.Stream.AUTO_REFINE, step)
+        state, ess, _ = warm.refine_best(state, xj, step, jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active), key,
+                                         iterations, samples, sprandom.Stream.AUTO_REFINE)
+        return np.asarray(state.alpha), np.where(active, np.max(ess, axis=0), -np.inf)
+
+    def alpha(self) -> jax.Array:
+        """The tables for the estimator call, ``(slots, N, width)``."""
+        return self.device_tables
