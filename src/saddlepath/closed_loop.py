@@ -130,7 +130,8 @@ class Rollouts:
                             adversary_noise_energy=_num(self.adversary_noise_energy[i]),
                             trajectory=_trim(self.trajectories[i]).tolist(),
                             replans=np.nonzero(self.replanned[i])[0].tolist(),
-                            plan_seconds=round(float(np.sum(self.plan_seconds[i])), 4),
+                            plan_seconds=[[int(k), round(float(self.plan_seconds[i, k]), 4)]
+                                          for k in np.nonzero(self.plan_seconds[i])[0]],
                             ess=[None if not np.isfinite(e) else round(float(e), 2) for e in self.ess[i]]))
         return out
 
@@ -158,8 +159,12 @@ class Rollouts:
         for i, r in enumerate(records):
             replans = [int(k) for k in r.get("replans", ())]
             replanned[i, replans] = True
-            if replans:  # the run's planning time, spread over its re-plans
-                plan_seconds[i, replans] = float(r.get("plan_seconds", 0.0)) / len(replans)
+            spent = r.get("plan_seconds", 0.0)
+            if isinstance(spent, list):  # [[step, seconds], ...]
+                for k, sec in spent:
+                    plan_seconds[i, int(k)] = float(sec)
+            elif spent:  # a run's total (the first stores): spread over its re-plans, or at its start
+                plan_seconds[i, replans or [0]] = float(spent) / max(len(replans), 1)
             tr = np.asarray(r["trajectory"], np.float32)
             traj[i, : len(tr)] = tr
             traj[i, len(tr):] = tr[-1]
