@@ -459,12 +459,15 @@ class _Decisions:
             self.fallbacks += np.asarray(full["fallback"], int)
             return {name: jnp.asarray(full[name]) for name in _RES_KEYS if name in full}
         if self.replanner is not None:
-            check_key = sprandom.derive_key(int(key), sprandom.Stream.AUTO_REFINE, 1 << 20)
-            self.replanner.maybe_replan(np.asarray(x), step, np.asarray(alive), np.asarray(run_ids), key, self.samples,
-                                        lambda tables: jax.device_get(self.fixed(x, step, run_ids, alive, check_key,
-                                                                                 tables)))
+            x_host, alive_host = np.asarray(x), np.asarray(alive)
+
+            def estimate(tables):  # the check's batch: fresh noise at the same states
+                check_key = sprandom.derive_key(int(key), sprandom.Stream.AUTO_REFINE, 1 << 20)
+                return jax.device_get(self.fixed(x, step, run_ids, alive, check_key, tables))
+
+            self.replanner.maybe_replan(x_host, step, alive_host, np.asarray(run_ids), key, self.samples, estimate)
             full = self.fixed(x, step, run_ids, alive, key, self.replanner.alpha())
-            self.replanner.observe(np.asarray(x), step, np.asarray(full[self.ess_key]), np.asarray(alive), self.samples)
+            self.replanner.observe(x_host, step, np.asarray(full[self.ess_key]), alive_host, self.samples)
             return {name: full[name] for name in _RES_KEYS if name in full}
         if self.fixed is not None:
             full = self.fixed(x, step, run_ids, alive, key, self.fixed_alpha)

@@ -30,17 +30,11 @@ import numpy as np
 from . import random as sprandom
 from .auto import AutoImportance, AutoPlan, auto_scales
 from .game import Game
-from .importance import WarmStart
+from .importance import WarmStart, pack_tracking
 from .planner import BatchPlan, plan_batch
 from .rollout import EngineOptions, dtype_of
 
-__all__ = ["AutoLoop", "Replanner", "packed_tables"]
-
-
-def packed_tables(plan: BatchPlan, game: Game) -> np.ndarray:
-    """A batched plan's tracking tables ``(R, N, tracking_width(game))``, as the engine reads them."""
-    R, N = plan.alpha.shape[:2]
-    return np.concatenate([plan.alpha, plan.gains.reshape(R, N, game.k * game.n), plan.nominal], axis=2)
+__all__ = ["AutoLoop", "Replanner"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,9 +49,6 @@ class AutoLoop:
     @property
     def proposal(self):
         return self.plan.proposal
-
-    def describe(self) -> dict:
-        return self.settings.describe()
 
 
 class Replanner:
@@ -80,7 +71,6 @@ class Replanner:
         self.marked = np.zeros(slots, bool)
         self.replanned = np.zeros((slots, game.steps), bool)
         self.plan_seconds = np.zeros((slots, game.steps))
-        self.failed_plans = 0
 
     def observe(self, x, step: int, ess, alive, samples: int) -> None:
         """Mark the live runs whose state left the tube at this decision or whose ESS fell too low."""
@@ -107,7 +97,7 @@ class Replanner:
         if ok.any():
             candidate = self.tables.copy()
             candidate[ok, step:] = planned[ok, step:]
-            refined, _ = self._refine(candidate, x, step, ok, run_ids, key, samples)
+            refined = self._refine(candidate, x, step, ok, run_ids, key, samples)
             old, new = estimate(self.device_tables), estimate(jnp.asarray(refined, self.dtype))
             better = ok & (np.asarray(new[self.ess_key]) > np.asarray(old[self.ess_key]))
             better &= np.asarray(new[self.log_xi_key]) >= np.asarray(old[self.log_xi_key])
@@ -116,7 +106,6 @@ class Replanner:
             self.replanned[better, step] = True
         seconds = time.perf_counter() - t_start
         self.plan_seconds[todo, step] = seconds / todo.sum()
-        self.failed_plans += int((todo & ~ok).sum())
         self.marked &= ~todo
 
     def _plan(self, x, step: int, todo) -> tuple[np.ndarray, np.ndarray]:
@@ -132,7 +121,7 @@ class Replanner:
             part = idx[lo:lo + size]
             pad = np.concatenate([part, np.full(size - part.size, part[0])])
             plan = self._plan_runs(x, step, pad)
-            tables[part] = packed_tables(plan, self.game)[: part.size]
+            tables[part] = pack_tracking(plan.alpha, plan.gains, plan.nominal)[: part.size]
             ok[part] = plan.ok[: part.size]
         return tables, ok
 
@@ -145,19 +134,19 @@ class Replanner:
                           barriers=pick("barriers"), clearance=pick("clearance"), stiffness=pick("stiffness"),
                           iterations=int(self.settings.replan_iterations))
 
-    def _refine(self, tables, x, step: int, active, run_ids, key, samples: int):
-        """Cross-entropy steps of the open-loop columns at each run's state (the start's smoothing);
-        returns the best iterate per run and its ESS."""
+    def _refine(self, tables, x, step: int, active, run_ids, key, samples: int) -> np.ndarray:
+        """Cross-entropy steps of the open-loop columns at each run's state (the start's smoothing):
+        the best iterate per run."""
         iterations = int(self.settings.replan_refine)
         if not iterations:
-            return tables, np.full(tables.shape[0], np.inf)
+            return tables
         warm = WarmStart(proposal=self.prototype, defensive=self.defensive, smooth=self.smooth)
         state = warm.init(self.game, tables.shape[0], samples, self.opts, k0=step, alpha=tables)
         xj = jnp.asarray(x, self.dtype)
         key = sprandom.derive_key(int(key), sprandom.Stream.AUTO_REFINE, step)
-        state, ess, _ = warm.refine_best(state, xj, step, jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active), key,
-                                         iterations, samples, sprandom.Stream.AUTO_REFINE)
-        return np.asarray(state.alpha), np.where(active, np.max(ess, axis=0), -np.inf)
+        state, _, _ = warm.refine_best(state, xj, step, jnp.asarray(run_ids, jnp.uint32), jnp.asarray(active), key,
+                                       iterations, samples, sprandom.Stream.AUTO_REFINE)
+        return np.asarray(state.alpha)
 
     def alpha(self) -> jax.Array:
         """The tables for the estimator call, ``(slots, N, width)``."""

@@ -21,7 +21,16 @@ docs page ``docs/importance-sampling.md``.
 from __future__ import annotations
 
 from .fallback import degenerate_runs, merge_runs, plain_fallback
-from .proposals import FeedbackProposal, OpenLoop, Proposal, TrackingProposal, WarmState, as_proposal, check_feedback
+from .proposals import (
+    FeedbackProposal,
+    OpenLoop,
+    Proposal,
+    TrackingProposal,
+    WarmState,
+    as_proposal,
+    check_feedback,
+    pack_tracking,
+)
 from .replay import ReplayKernel, path_moments, replay_kernel
 from .solve import solve_with_proposal
 from .warm_start import WarmStart
@@ -31,6 +40,7 @@ __all__ = [
     "OpenLoop",
     "FeedbackProposal",
     "TrackingProposal",
+    "pack_tracking",
     "as_proposal",
     "check_feedback",
     "solve_with_proposal",

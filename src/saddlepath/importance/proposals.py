@@ -29,8 +29,8 @@ from ..game import Game
 from ..rollout import EngineOptions, tracking_drift, tracking_width
 from ..weights import DEGENERATE_ESS
 
-__all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "TrackingProposal", "as_proposal", "check_feedback",
-           "WarmState"]
+__all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "TrackingProposal", "pack_tracking", "as_proposal",
+           "check_feedback", "WarmState"]
 
 
 class Proposal:
@@ -163,6 +163,13 @@ class FeedbackProposal(Proposal):
         return _resolve_sequence(self.alpha, self.start, game, k0)
 
 
+def pack_tracking(alpha, gains, nominal) -> np.ndarray:
+    """Tracking tables as the engine reads them, ``[alpha | gains (row-major) | nominal]`` on the last
+    axis: ``alpha (..., N, k)``, ``gains (..., N, k, n)``, ``nominal (..., N, n)``."""
+    gains = np.asarray(gains)
+    return np.concatenate([alpha, gains.reshape(gains.shape[:-2] + (-1,)), nominal], axis=-1)
+
+
 @dataclass(frozen=True, eq=False)
 class TrackingProposal(Proposal):
     """Tabulated affine feedback ``α(x, t_j) = alpha[j] + gains[j] (nominal[j] − x)``: an open-loop
@@ -203,7 +210,7 @@ class TrackingProposal(Proposal):
             raise ValueError(f"the tracking proposal's tables are for {self.alpha.shape[0]} steps, "
                              f"{self.alpha.shape[1]} noise and {self.gains.shape[2]} state dimensions; the game "
                              f"has N={N}, k={k}, n={n}")
-        table = np.concatenate([self.alpha, self.gains.reshape(N, k * n), self.nominal], axis=1)
+        table = pack_tracking(self.alpha, self.gains, self.nominal)
         assert table.shape[1] == tracking_width(game)
         return table
 
