@@ -424,6 +424,71 @@ def test_compaction_does_not_change_results(pursuit_game):
         np.testing.assert_array_equal(fa, fb)
 
 
+@pytest.mark.parametrize("runs,samples", [(4, 600), (1, 600), (3, 300)])
+def test_grouped_working_set_does_not_change_results(pursuit_game, runs, samples):
+    """A proposal's tables broadcast over equal blocks of one run each, with compaction inside the
+    blocks (``EngineOptions.grouped``), give the numbers of the per-path gather and one flat working
+    set, bit for bit: with whole runs per device, with one run split over the devices, and (falling
+    back to the gather) where runs straddle devices.  Per-run tables differ, so a wrong group's row
+    would show."""
+    from saddlepath.estimator import Estimator
+    from saddlepath.rollout import EngineOptions, device_count, group_block
+
+    g = pursuit_game
+    rng = np.random.default_rng(3)
+    alpha = jnp.asarray(rng.normal(0.0, 1.5, (runs, g.steps, g.k)), jnp.float32)
+    x = np.tile(np.asarray(PURSUIT_X0, np.float32), (runs, 1)) + 0.02 * np.arange(runs)[:, None]
+    ids, act = np.arange(runs, dtype=np.uint32) + 5, np.ones(runs, bool)
+    out = {}
+    for grouped in (True, False):
+        est = Estimator(g, runs, samples, EngineOptions(grouped=grouped, min_width=16), proposal=True, defensive=0.1)
+        out[grouped] = jax.device_get(est(x, 20, ids, act, 52, alpha))
+    block = group_block(runs, samples, runs * samples, device_count(EngineOptions()))
+    if device_count(EngineOptions()) == 2:  # the layouts named above
+        assert (block is None) == (runs == 3)
+    assert 0.05 < np.min(out[True]["exit_fraction"]) and np.max(out[True]["exit_fraction"]) < 0.95
+    assert runs == 1 or np.ptp(out[True]["log_xi"]) > 0  # the runs' tables differ
+    for name in out[True]:
+        np.testing.assert_array_equal(np.asarray(out[True][name]), np.asarray(out[False][name]), err_msg=name)
+
+
+def test_sub_batches_skip_inactive_runs(pursuit_game):
+    """A sub-batched estimator packs the active runs into as few calls as hold them: the runs'
+    numbers are those of the call with every run active, bit for bit, and one call is made."""
+    from saddlepath.estimator import Estimator, _packing
+    from saddlepath.rollout import EngineOptions, device_count
+
+    g, S = pursuit_game, 256
+    opts = EngineOptions(batch_limit=S * 2 // device_count(EngineOptions()))  # two runs per call
+    est = Estimator(g, 4, S, opts)
+    assert est.runs_per_call == 2
+    x = np.tile(np.asarray(PURSUIT_X0, np.float32), (4, 1)) + 0.03 * np.arange(4)[:, None]
+    ids = np.arange(4, dtype=np.uint32) + 9
+    full = jax.device_get(est(x, 10, ids, np.ones(4, bool), 77))
+    calls = []
+    real = est._call
+    est._call = lambda *a: calls.append(1) or real(*a)
+    part = jax.device_get(est(x, 10, ids, np.array([False, False, True, False]), 77))
+    assert len(calls) == 1
+    for name in full:
+        np.testing.assert_array_equal(np.asarray(part[name])[2], np.asarray(full[name])[2], err_msg=name)
+    order, back = _packing(np.array([False, True, False, True]), 2)  # no slot to spare: every run
+    np.testing.assert_array_equal(order, np.arange(4))
+    order, back = _packing(np.array([False, False, False, True, False]), 2)  # one call, a spare slot
+    np.testing.assert_array_equal(order, [3, 0])
+    np.testing.assert_array_equal(back, [1, 1, 1, 0, 1])
+
+
+def test_group_block_layouts():
+    from saddlepath.rollout import group_block
+
+    assert group_block(4, 300, 1200, 2) == 300  # two runs per device
+    assert group_block(1, 600, 600, 2) == 300  # one run over both devices
+    assert group_block(3, 300, 900, 2) is None  # a run straddles the devices
+    assert group_block(2, 300, 602, 2) is None  # padding
+    assert group_block(5, 64, 320, 1) == 64
+
+
 @pytest.mark.parametrize("t", [0.0, 0.37])
 def test_count_every_does_not_change_results(pursuit_game, t):
     """Counting the alive paths every few steps only delays compaction and the end of the loop

@@ -100,9 +100,10 @@ class AutoImportance:
         estimate of it (step 4 of the module notes); ``False``: the pilot's alone.
     replan: in a closed loop, re-plan a run's proposal from its state (:mod:`saddlepath.replan`)
         when it leaves the tube, radius ``tube`` times the start's distance to the boundary, or a
-        decision's ESS falls below ``replan_ess_fraction`` of its paths; re-plans happen every
+        median decision's ESS since the last checkpoint falls below ``replan_ess_fraction`` of its paths
+        (see :mod:`saddlepath.replan`); re-plans happen every
         ``replan_every`` steps, with ``replan_iterations`` optimiser iterations per width and
-        ``replan_refine`` cross-entropy steps at the decision's sample size.
+        ``replan_refine`` cross-entropy steps at the decision's sample size (0: none).
     """
 
     pilot_samples: int = 10_000
@@ -124,7 +125,7 @@ class AutoImportance:
         check_count("refine_samples", self.refine_samples, minimum=2)
         check_count("replan_every", self.replan_every, minimum=1)
         check_count("replan_iterations", self.replan_iterations, minimum=1)
-        check_count("replan_refine", self.replan_refine)
+        check_count("replan_refine", self.replan_refine, minimum=0)
         if not (np.isfinite(self.tube) and self.tube > 0):
             raise ValueError(f"tube must be a positive number, got {self.tube}")
         if not 0 <= self.replan_ess_fraction <= 1:

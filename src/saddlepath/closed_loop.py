@@ -461,9 +461,9 @@ class _Decisions:
         if self.replanner is not None:
             x_host, alive_host = np.asarray(x), np.asarray(alive)
 
-            def estimate(tables):  # the check's batch: fresh noise at the same states
+            def estimate(tables, runs):  # the check's batch: fresh noise at the same states, for these runs
                 check_key = sprandom.derive_key(int(key), sprandom.Stream.AUTO_REFINE, 1 << 20)
-                return jax.device_get(self.fixed(x, step, run_ids, alive, check_key, tables))
+                return jax.device_get(self.fixed(x, step, run_ids, alive_host & runs, check_key, tables))
 
             self.replanner.maybe_replan(x_host, step, alive_host, np.asarray(run_ids), key, self.samples, estimate)
             full = self.fixed(x, step, run_ids, alive, key, self.replanner.alpha())

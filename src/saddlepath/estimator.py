@@ -39,6 +39,7 @@ from .rollout import (
     compiler_options,
     device_count,
     dtype_of,
+    group_block,
     padded_paths,
     placement,
     tracking_width,
@@ -130,7 +131,15 @@ def _runs_per_call(runs: int, samples: int, opts: EngineOptions) -> int:
     """Runs per compiled call: a big batch runs as a sequence of sub-batches of whole runs
     (see ``EngineOptions.batch_limit``); each sub-batch's numbers depend only on run ids."""
     limit = batch_limit(opts)
-    return runs if limit is None else max(1, min(runs, (limit * device_count(opts)) // samples))
+    if limit is None:
+        return runs
+    most = max(1, min(runs, (limit * device_count(opts)) // samples))
+    calls = -(-runs // most)
+    even = -(-runs // calls)  # as many calls, sized evenly (no mostly-idle last call)
+    ndev = device_count(opts)
+    if even % ndev and -(-even // ndev) * ndev <= most:  # whole runs per device where that fits
+        even = -(-even // ndev) * ndev
+    return even
 
 
 def _estimates(cost, log_lr, exited, valid, eps0, lam, gains: list) -> tuple:
@@ -225,7 +234,8 @@ class Estimator:
     A batch of more paths than ``EngineOptions.batch_limit`` per device is run as
     a sequence of compiled calls on ``runs_per_call`` whole runs each: every run's
     paths are the same, so only the per-run reductions' float rounding can differ
-    from one big call."""
+    from one big call.  Where the active runs fit in fewer calls, only those are made, on the
+    active runs packed first (:func:`_packing`): a closed loop's ended runs cost nothing."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
                  unaware: bool = False, proposal: bool = False, feedback: Callable | None = None,
@@ -241,7 +251,10 @@ class Estimator:
         self.paths = padded_paths(self.runs_per_call * samples, opts)
         self.proposal = bool(proposal or feedback is not None or tracking)
         self.tracking = bool(tracking)
-        rollout = build_rollout(game, self.paths, opts, proposal=self.proposal, feedback=feedback, tracking=tracking)
+        block = (group_block(self.runs_per_call, samples, self.paths, device_count(opts))
+                 if self.proposal and opts.grouped else None)
+        rollout = build_rollout(game, self.paths, opts, proposal=self.proposal, feedback=feedback, tracking=tracking,
+                                block=block)
         gather = self._placement if device_count(opts) > 1 else None
         self._np_dtype = np.dtype(dtype)
         run = _estimate_fn(game, self.runs_per_call, samples, self.paths, opts, rollout, n_plain=n_plain,
@@ -272,18 +285,40 @@ class Estimator:
         R, sub = self.runs, self.runs_per_call
         if sub >= R:
             return self._call(x, k0, run_ids, active, key, alpha)
-        x, run_ids, active = np.asarray(x), np.asarray(run_ids), np.asarray(active)
+        x, run_ids, active = np.asarray(x), np.asarray(run_ids), np.asarray(active, bool)
+        order, back = _packing(active, sub)
+        alpha = jnp.asarray(alpha) if self.proposal else alpha
         parts = []
-        for i in range(0, R, sub):
-            j = min(i + sub, R)
-            pick = np.minimum(np.arange(i, i + sub), j - 1)  # the last sub-batch repeats its last run…
+        for i in range(0, order.size, sub):
+            j = min(i + sub, order.size)
+            pick = order[np.minimum(np.arange(i, i + sub), j - 1)]  # the last sub-batch repeats its last run…
             act = active[pick] & (np.arange(i, i + sub) < j)  # …inactive
-            out = self._call(x[pick], k0, run_ids[pick], act, key, jnp.asarray(alpha)[pick] if self.proposal else alpha)
+            out = self._call(x[pick], k0, run_ids[pick], act, key, alpha[pick] if self.proposal else alpha)
             # one sub-batch at a time: each is sharded over the host devices, which meet in an
             # all-gather; several in flight at once can take every thread of the CPU client's
             # pool with one device's half each and wait for each other forever (a deadlock)
             parts.append(jax.block_until_ready(out))
-        return {name: jnp.concatenate([p[name] for p in parts])[:R] for name in parts[0]}
+        return {name: jnp.concatenate([p[name] for p in parts])[back] for name in parts[0]}
+
+
+def _packing(active: np.ndarray, sub: int) -> tuple[np.ndarray, np.ndarray]:
+    """The runs to call, in order, in sub-batches of ``sub``, and where each run's results are in their
+    concatenation: ``(order, back)``.  All runs in order; or, where fewer calls hold the active runs
+    with a slot to spare, the active runs first and as many calls as they fill (an inactive run's
+    results, which nobody reads, are then a spare slot's).  A run's paths and numbers do not
+    depend on its slot (its noise is its id's)."""
+    R = active.size
+    everything = (np.arange(R), np.arange(R))
+    on = np.flatnonzero(active)
+    calls = -(-max(on.size, 1) // sub)
+    if calls >= -(-R // sub) or on.size >= calls * sub:
+        return everything
+    off = np.flatnonzero(~active)
+    order = np.concatenate([on, off])[: calls * sub]
+    back = np.empty(R, np.int64)
+    back[on] = np.arange(on.size)
+    back[off] = on.size  # the first spare slot: an inactive run's
+    return order, back
 
 
 def pack_inputs(x, k0, run_ids, active, key, dtype) -> np.ndarray:

@@ -47,6 +47,7 @@ MEMORY, LINESEARCH_STEPS, ARMIJO = 10, 10, 1e-4
 EPS32 = float(np.finfo(np.float32).eps)
 
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_DISTANCE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True)
@@ -243,6 +244,14 @@ def _plan_one(game: Game, iterations: int, x0, k0, a0, widths, barriers, clearan
     return a, K, xs, action, pd & finite
 
 
+def _distance(game: Game):
+    """The safe set's signed distance of a batch of states, jitted once per game (a closed loop
+    checks its re-planned states at every checkpoint)."""
+    if game not in _DISTANCE:
+        _DISTANCE[game] = jax.jit(jax.vmap(game.safe_set.signed_distance))
+    return _DISTANCE[game]
+
+
 def _compiled(game: Game, iterations: int, chunk: int):
     """The jitted planner for this game, iteration count and chunk (cached per game): runs are vmapped
     ``chunk`` at a time, the chunks in sequence (:func:`jax.lax.map`; ``chunk=1`` plans one run after another)."""
@@ -303,7 +312,7 @@ def _inputs(game: Game, x, k0, alpha0, widths, barriers, clearance, stiffness) -
     for name, v in (("clearance", clearance), ("stiffness", stiffness)):
         if np.any(v < 0):
             raise ValueError(f"{name} must be >= 0, got {v.tolist()}")
-    d = np.asarray(jax.vmap(game.safe_set.signed_distance)(jnp.asarray(x, jnp.float32)))
+    d = np.asarray(_distance(game)(jnp.asarray(x, jnp.float32)))
     if not np.all(d > 0):
         raise ValueError(f"x rows {np.flatnonzero(~(d > 0)).tolist()} are not inside the safe set")
     return x, k0, alpha0, widths, barriers, clearance, stiffness

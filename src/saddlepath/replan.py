@@ -4,9 +4,12 @@
 (:func:`saddlepath.auto.auto_proposal`) and gives every run its own copy of its tables (a
 :class:`~saddlepath.importance.TrackingProposal` is data to the engine: nothing is compiled per
 plan).  A run is marked for a re-plan when its state leaves the plan's tube (a deviation from
-the nominal path larger than :attr:`~saddlepath.auto.AutoImportance.tube` times the start's
-distance to the boundary, on the safe set's coordinates) or a decision's ESS falls below
-:attr:`~saddlepath.auto.AutoImportance.replan_ess_fraction` of its paths.  Every
+the nominal path of the plan tried last there, kept or not, larger than
+:attr:`~saddlepath.auto.AutoImportance.tube` times the start's distance to the boundary, on the
+safe set's coordinates) or the median ESS of its decisions since the last checkpoint falls below
+:attr:`~saddlepath.auto.AutoImportance.replan_ess_fraction` of its paths (after a checkpoint that
+tried to re-plan it, half the ESS share of the plan it kept there, where that is lower: a start
+whose weights are poor for any plan is not re-planned at every checkpoint).  Every
 :attr:`~saddlepath.auto.AutoImportance.replan_every` steps the marked runs are re-planned
 together by the compiled batched planner (:func:`saddlepath.planner.plan_batch`): the minimum
 action from the run's ``(x, t)``, warm-started from its previous drift (absolute-indexed, so the
@@ -28,10 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import random as sprandom
-from .auto import AutoImportance, AutoPlan, auto_scales
+from .auto import AutoImportance, AutoPlan
 from .game import Game
 from .importance import WarmStart, pack_tracking
-from .planner import BatchPlan, plan_batch
+from .planner import BatchPlan, auto_settings, plan_batch
 from .rollout import EngineOptions, dtype_of
 
 __all__ = ["AutoLoop", "Replanner"]
@@ -63,47 +66,70 @@ class Replanner:
         self.smooth = int(loop.plan.scales.get("smooth", 5))
         table = prop.sequence(game, 0)
         self.tables = np.repeat(table[None], slots, axis=0)
+        #: the nominal path of each run's tube: of the plan tried last there, kept or not
+        self.reference = self.tables[:, :, -game.n:].copy()
         self.device_tables = jnp.asarray(self.tables, self.dtype)
         self.defensive = float(prop.defensive)
         self.coords = np.asarray(sorted(game.safe_set.coords), int)
         self.radius = float(self.settings.tube) * float(loop.plan.scales["d0"])
         self.ess_min = float(self.settings.replan_ess_fraction)
+        #: each run's ESS threshold (a share of its paths): ``replan_ess_fraction``, or half the ESS share
+        #: its plan had when last tried against a new one, where that is lower
+        self.ess_floor = np.full(slots, self.ess_min)
+        self.last_ess = np.full(slots, np.nan)
+        #: the ESS shares of the decisions since the last checkpoint (one decision's ESS is noisy: the
+        #: test reads their median)
+        self.window = np.full((slots, int(self.settings.replan_every)), np.inf)
         self.marked = np.zeros(slots, bool)
         self.replanned = np.zeros((slots, game.steps), bool)
         self.plan_seconds = np.zeros((slots, game.steps))
 
     def observe(self, x, step: int, ess, alive, samples: int) -> None:
-        """Mark the live runs whose state left the tube at this decision or whose ESS fell too low."""
-        n = self.game.n
-        nominal = self.tables[:, step, -n:]
+        """Mark the live runs whose state left the tube at this decision, and keep the decision's ESS
+        for the checkpoint's test."""
+        nominal = self.reference[:, step]
         dev = np.max(np.abs(np.asarray(x, float)[:, self.coords] - nominal[:, self.coords]), axis=1)
-        low = np.nan_to_num(np.asarray(ess, float), nan=np.inf) < self.ess_min * samples
-        self.marked |= np.asarray(alive, bool) & ((dev > self.radius) | low)
+        self.last_ess = np.asarray(ess, float) / samples
+        self.window[:, step % self.window.shape[1]] = np.nan_to_num(self.last_ess, nan=np.inf)
+        self.marked |= np.asarray(alive, bool) & (dev > self.radius)
 
     def maybe_replan(self, x, step: int, alive, run_ids, key, samples: int, estimate) -> None:
         """At a checkpoint step, re-plan the marked live runs from their states: one batched planner
         call, then a few cross-entropy steps of the new plans at the decision's sample size.  A run
-        keeps its new plan only where, on the same noise at its state (``estimate(tables)``: the
-        decision's estimator), it has the higher ESS *and* no lower estimate of ``log ξ``: a proposal
-        locked onto the quick-exit mode has near-equal weights (a high ESS) but misses the surviving
-        paths' weight, which its ``ξ`` estimate shows by many nats."""
+        keeps its new plan only where, on the same noise at its state (``estimate(tables, runs)``: the
+        decision's estimator, for the runs given as active), it has the higher ESS *and* no lower
+        estimate of ``log ξ``: a proposal locked onto the quick-exit mode has near-equal weights (a high
+        ESS) but misses the surviving paths' weight, which its ``ξ`` estimate shows by many nats.  Kept
+        or not, the new plan's path becomes the run's tube: a rejected plan says the run's plan is
+        still the better one from here, and trying again at every checkpoint from along the path just
+        planned would cost a plan each time for the same answer."""
         every = int(self.settings.replan_every)
-        todo = self.marked & np.asarray(alive, bool)
-        if step == 0 or step % every or not todo.any() or step >= self.game.steps - 1:
+        if step == 0 or step % every or step >= self.game.steps - 1:
+            return
+        low = np.median(self.window, axis=1) < self.ess_floor  # the median decision since the last checkpoint
+        self.window[:] = np.inf
+        todo = (self.marked | low) & np.asarray(alive, bool)
+        if not todo.any():
             return
         t_start = time.perf_counter()
         x = np.asarray(x, float)
         planned, ok = self._plan(x, step, todo)
+        kept_ess = self.last_ess.copy()  # the ESS share of the plan each run has after this checkpoint
         if ok.any():
             candidate = self.tables.copy()
             candidate[ok, step:] = planned[ok, step:]
             refined = self._refine(candidate, x, step, ok, run_ids, key, samples)
-            old, new = estimate(self.device_tables), estimate(jnp.asarray(refined, self.dtype))
+            old, new = estimate(self.device_tables, ok), estimate(jnp.asarray(refined, self.dtype), ok)
             better = ok & (np.asarray(new[self.ess_key]) > np.asarray(old[self.ess_key]))
             better &= np.asarray(new[self.log_xi_key]) >= np.asarray(old[self.log_xi_key])
             self.tables[better, step:] = refined[better, step:]
             self.device_tables = jnp.asarray(self.tables, self.dtype)
             self.replanned[better, step] = True
+            self.reference[ok, step:] = refined[ok, step:, -self.game.n:]
+            kept_ess[ok] = np.where(better, new[self.ess_key], old[self.ess_key])[ok] / samples
+        # the ESS test now asks for a fall to half the kept plan's share: where a re-plan could not beat
+        # it, a state whose weights are as spread as at this checkpoint would only repeat the attempt
+        self.ess_floor[todo] = np.minimum(self.ess_min, 0.5 * np.nan_to_num(kept_ess[todo], nan=self.ess_min))
         seconds = time.perf_counter() - t_start
         self.plan_seconds[todo, step] = seconds / todo.sum()
         self.marked &= ~todo
@@ -128,11 +154,8 @@ class Replanner:
     def _plan_runs(self, x, step: int, runs: np.ndarray) -> BatchPlan:
         """One :func:`~saddlepath.planner.plan_batch` call for the given runs, each with its own scales."""
         game = self.game
-        scales = [auto_scales(game, x[r], step) for r in runs]
-        pick = lambda key: np.array([sc[key] for sc in scales], float)  # noqa: E731
-        return plan_batch(game, x[runs], np.full(runs.size, step), self.tables[runs, :, :game.k], widths=pick("widths"),
-                          barriers=pick("barriers"), clearance=pick("clearance"), stiffness=pick("stiffness"),
-                          iterations=int(self.settings.replan_iterations))
+        return plan_batch(game, x[runs], np.full(runs.size, step), self.tables[runs, :, :game.k],
+                          **auto_settings(game, x[runs], step), iterations=int(self.settings.replan_iterations))
 
     def _refine(self, tables, x, step: int, active, run_ids, key, samples: int) -> np.ndarray:
         """Cross-entropy steps of the open-loop columns at each run's state (the start's smoothing):

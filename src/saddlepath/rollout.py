@@ -49,7 +49,7 @@ from .game import Game
 from .soa import soa_vmap
 
 __all__ = ["EngineOptions", "RolloutOutput", "batch_limit", "build_rollout", "bridge_crossing_probability",
-           "compiler_options", "device_count", "dtype_of", "padded_paths", "placement", "tracking_drift",
+           "compiler_options", "device_count", "dtype_of", "group_block", "padded_paths", "placement", "tracking_drift",
            "tracking_width"]
 
 
@@ -76,6 +76,11 @@ class EngineOptions:
     #: own default is 256, and the wider vectors pay off on a CPU with AVX-512 (a preference
     #: only: a CPU without AVX-512 keeps 256).  None: XLA's default.  Ignored on GPU.
     cpu_vector_width: int | None = 512
+    #: a proposal's per-group tables read by broadcasting each group's row over its block of paths,
+    #: where the batch lies in equal blocks of one group (:func:`group_block`), and compaction that
+    #: keeps the blocks; False: a per-path gather and one flat working set.  Results do not depend
+    #: on it (tested)
+    grouped: bool = True
 
 
 @dataclass
@@ -236,6 +241,46 @@ def _widths(P: int, opts: EngineOptions) -> list[int]:
     return ws
 
 
+def group_block(runs: int, samples: int, paths: int, devices: int) -> int | None:
+    """Paths per proposal group on each device when a batch of ``runs × samples`` paths (run-major,
+    ``paths`` in all) lies on the devices in whole equal blocks of one group each (every device holds
+    whole runs, or a part of one run), else ``None``.  With such a layout a path's group is its slot
+    divided by the block, and the engine reads a proposal's table rows by broadcasting instead of a
+    per-path gather."""
+    local = paths // devices
+    if paths != runs * samples or not runs or not samples or paths % devices or not local:
+        return None
+    if local % samples == 0:
+        return samples
+    return local if samples % local == 0 else None
+
+
+def _block_widths(block: int, groups: int, opts: EngineOptions) -> list[int]:
+    """Per-group widths of the compaction levels of a grouped working set: ``block``, then shrinking
+    by ``opts.shrink`` while the whole set keeps at least ``opts.min_width`` paths."""
+    ws = [block]
+    if opts.compaction:
+        while int(ws[-1] * opts.shrink) >= 1 and groups * int(ws[-1] * opts.shrink) >= opts.min_width:
+            ws.append(int(ws[-1] * opts.shrink))
+    return ws
+
+
+def _alive_first_grouped(alive, groups: int, width: int):
+    """:func:`_alive_first` within each of ``groups`` equal blocks of the working set: the indices of
+    a working set of ``groups`` blocks of ``width``, block ``g`` holding block ``g``'s alive entries
+    first, in order (a block's surplus dead entries are dropped; never an alive one, since a level
+    ends only when every block has at most ``width`` alive)."""
+    a = alive.reshape(groups, -1).astype(jnp.int32)
+    W = a.shape[1]
+    before_alive = jnp.cumsum(a, axis=1) - a
+    before_dead = jnp.arange(W, dtype=jnp.int32)[None, :] - before_alive
+    pos = jnp.where(a > 0, before_alive, jnp.sum(a, axis=1, keepdims=True) + before_dead)
+    target = jnp.arange(groups, dtype=jnp.int32)[:, None] * width + pos
+    target = jnp.where(pos < width, target, groups * width).reshape(-1)
+    src = jnp.arange(groups * W, dtype=jnp.int32)
+    return jnp.zeros(groups * width, jnp.int32).at[target].set(src, mode="drop")
+
+
 def _alive_first(alive, width: int):
     """Indices of the first ``width`` entries of a stable partition, alive entries first.
 
@@ -274,7 +319,7 @@ class _PathKernel:
     constants, the options) and the pieces of its loop, traced in this order per step."""
 
     def __init__(self, game: Game, opts: EngineOptions, dtype, devices: int, local_paths: int, proposal: bool,
-                 feedback: Callable | None, groups: int, tracking: bool = False):
+                 feedback: Callable | None, groups: int, tracking: bool = False, block: int | None = None):
         self.dtype = dtype
         self.devices = devices
         self.steps, self.noise_dim = game.steps, game.k
@@ -287,7 +332,13 @@ class _PathKernel:
         self.tracking = tracking
         self.n = game.n
         self.groups = groups
-        self.widths = _widths(local_paths, opts)
+        # a grouped working set (see group_block): ``block_groups`` equal blocks, one per proposal group
+        self.block_groups = local_paths // block if block and proposal else 0
+        if self.block_groups:
+            self.group_widths = _block_widths(block, self.block_groups, opts)
+            self.widths = [self.block_groups * w for w in self.group_widths]
+        else:
+            self.widths = _widths(local_paths, opts)
         self.unroll = max(1, int(opts.unroll))
         self.count_every = int(opts.count_every)
         if self.count_every < 1:
@@ -338,7 +389,7 @@ class _PathKernel:
     def girsanov(self, x_next, state: PathState, x, t, step, eps, live, alpha, sigma_paths):
         """The proposal's drift added to the plain step and the Girsanov increment of the log
         likelihood ratio, ``log dP/dQ_α = −αᵀε√Δ − (c − ½)‖α‖²Δ``, for the running paths."""
-        row = alpha[state.group, jnp.minimum(step, self.steps - 1)].astype(self.dtype).T  # (width, P)
+        row = self.table_rows(alpha, state, step, x.shape[1])  # (width, P)
         alpha_paths = tracking_drift(row, x, self.noise_dim, self.n) if self.tracking else row  # (k, P)
         if self.feedback is not None:
             alpha_paths = alpha_paths + self.feedback(x, t).astype(self.dtype)
@@ -348,6 +399,22 @@ class _PathKernel:
         increment = (-_rowsum(alpha_paths * eps) * self.sqrt_dt
                      - (c - 0.5) * _rowsum(alpha_paths * alpha_paths) * self.dt)
         return x_next, state.log_lr + jnp.where(live, increment, 0.0)
+
+    def table_rows(self, alpha, state: PathState, step, paths: int):
+        """Each path's row of the proposal table at ``step``, ``(width, P)``: the one row broadcast for
+        a one-run table; in a grouped working set its group's row broadcast over the group's block
+        (the device's first group is its first path's); else a gather by the path's group."""
+        at = jnp.minimum(step, self.steps - 1)
+        if alpha.shape[0] == 1:  # one table (one run): every path's row
+            row = lax.dynamic_index_in_dim(alpha[0], at, axis=0, keepdims=False).astype(self.dtype)
+            return jnp.broadcast_to(row[:, None], (row.shape[0], paths))
+        if not self.block_groups:
+            return alpha[state.group, at].astype(self.dtype).T
+        G = self.block_groups
+        rows = lax.dynamic_slice_in_dim(lax.dynamic_index_in_dim(alpha, at, axis=1, keepdims=False),
+                                        state.group[0], G, axis=0).astype(self.dtype)  # (G, width)
+        width = rows.shape[1]
+        return jnp.broadcast_to(rows.T[:, :, None], (width, G, paths // G)).reshape(width, paths)
 
     def exit_test(self, state: PathState, x_next, sigma_paths, key, step):
         """Which paths exit in this step (outside at ``x_next``, or, with the bridge, crossing
@@ -438,19 +505,26 @@ class _PathKernel:
         N, G = self.steps, self.groups
         sums = (dict(num=jnp.zeros((G, N, self.noise_dim), self.dtype), den=jnp.zeros((G, N), self.dtype),
                      dc=jnp.zeros((G, N), self.dtype)) if G else {})
-        widths = self.widths
+        widths = self.group_widths if self.block_groups else self.widths
+        G = self.block_groups
         for i in range(len(widths)):
             next_width = widths[i + 1] if i + 1 < len(widths) else 0
 
             def cond(carry, next_width=next_width):
                 at, now, _ = carry
-                count = jnp.sum(now.alive.astype(jnp.int32))
+                alive = now.alive.astype(jnp.int32)
+                if G and next_width:  # the fullest group decides
+                    count = jnp.max(jnp.sum(alive.reshape(G, -1), axis=1))
+                else:
+                    count = jnp.sum(alive)
                 return (at < N) & (count > next_width)
 
             step, state, sums = lax.while_loop(cond, lambda carry: self.loop_body(carry, key, alpha), (step, state, sums))
             result = _write_back(result, state)
             if next_width:
-                state = _take(state, _alive_first(state.alive, next_width))
+                order = (_alive_first_grouped(state.alive, G, next_width) if G
+                         else _alive_first(state.alive, next_width))
+                state = _take(state, order)
         return result, sums
 
     def run(self, x, alive, ids, start_step, key, alpha, group, coef, weight):
@@ -497,7 +571,8 @@ def tracking_drift(row, x, k: int, n: int):
 
 
 def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = False,
-                  feedback: Callable | None = None, accumulate: int = 0, tracking: bool = False) -> Callable:
+                  feedback: Callable | None = None, accumulate: int = 0, tracking: bool = False,
+                  block: int | None = None) -> Callable:
     """Compile-ready rollout over ``paths`` paths (a multiple of the device count).
 
     Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, key, alpha, group (P,), coef (P,))
@@ -521,7 +596,13 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     returns in ``RolloutOutput.sums`` the per-step sums, for each group ``g < G``,
     over the paths of the group still running at that step, of ``weight·ε``,
     ``weight`` and ``weight·c`` (what a cross-entropy update of an open-loop
-    proposal needs; paths with ``alive0`` False cost nothing after compaction)."""
+    proposal needs; paths with ``alive0`` False cost nothing after compaction).
+
+    ``block`` (with ``proposal=True``): the batch lies on the devices in equal blocks of ``block``
+    paths of one group each (:func:`group_block`, with ``group`` the block index): the table rows
+    are then broadcast over the blocks instead of gathered per path, and compaction keeps the blocks
+    (each shrinks to the next width once no block has more alive paths).  Results do not depend on
+    it."""
     dtype = dtype_of(opts.dtype)
     devices = device_count(opts)
     if paths % devices:
@@ -531,7 +612,10 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
         raise ValueError("accumulate needs proposal=True (the sums are per proposal group)")
     if tracking and not proposal:
         raise ValueError("tracking needs proposal=True (the table is the proposal)")
-    kernel = _PathKernel(game, opts, dtype, devices, paths // devices, proposal, feedback, groups, tracking)
+    if block is not None and (not proposal or (paths // devices) % int(block)):
+        raise ValueError(f"block={block} needs proposal=True and divide the {paths // devices} paths per device")
+    kernel = _PathKernel(game, opts, dtype, devices, paths // devices, proposal, feedback, groups, tracking,
+                         None if block is None else int(block))
     fn = _sharded(kernel.run, devices)
 
     def rollout(x_start, alive0, ids, k0, key, alpha=None, group=None, coef=None, weight=None):

@@ -56,6 +56,8 @@ class ReplayKernel:
         self.feedback = feedback
         self.tracking = bool(tracking)
         self.lam = float(game.lam)
+        # one flat working set (no grouped blocks): a refinement often has few of its runs active,
+        # and only a flat set shrinks to those
         self._rollout = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, tracking=tracking)
         self._replayer = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, accumulate=runs,
                                        tracking=tracking)
