@@ -439,10 +439,15 @@ def test_grouped_working_set_does_not_change_results(pursuit_game, runs, samples
     alpha = jnp.asarray(rng.normal(0.0, 1.5, (runs, g.steps, g.k)), jnp.float32)
     x = np.tile(np.asarray(PURSUIT_X0, np.float32), (runs, 1)) + 0.02 * np.arange(runs)[:, None]
     ids, act = np.arange(runs, dtype=np.uint32) + 5, np.ones(runs, bool)
-    out = {}
+    out, few = {}, {}
+    one = np.arange(runs) == runs - 1  # fewer than half the runs active: a grouped estimator runs flat
     for grouped in (True, False):
         est = Estimator(g, runs, samples, EngineOptions(grouped=grouped, min_width=16), proposal=True, defensive=0.1)
         out[grouped] = jax.device_get(est(x, 20, ids, act, 52, alpha))
+        few[grouped] = jax.device_get(est(x, 20, ids, one, 52, alpha))
+        assert (est._run_flat is not None) == (grouped and est.block is not None and runs > 2)
+    for name in few[True]:
+        np.testing.assert_array_equal(np.asarray(few[True][name])[one], np.asarray(few[False][name])[one], err_msg=name)
     block = group_block(runs, samples, runs * samples, device_count(EngineOptions()))
     if device_count(EngineOptions()) == 2:  # the layouts named above
         assert (block is None) == (runs == 3)

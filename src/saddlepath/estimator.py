@@ -235,7 +235,9 @@ class Estimator:
     a sequence of compiled calls on ``runs_per_call`` whole runs each: every run's
     paths are the same, so only the per-run reductions' float rounding can differ
     from one big call.  Where the active runs fit in fewer calls, only those are made, on the
-    active runs packed first (:func:`_packing`): a closed loop's ended runs cost nothing."""
+    active runs packed first (:func:`_packing`).  A proposal estimator whose runs lie in equal
+    blocks (:attr:`~saddlepath.rollout.EngineOptions.grouped`) runs a call with fewer than half of
+    its runs active in the flat layout (compiled when first needed): the numbers are the same."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
                  unaware: bool = False, proposal: bool = False, feedback: Callable | None = None,
@@ -251,19 +253,25 @@ class Estimator:
         self.paths = padded_paths(self.runs_per_call * samples, opts)
         self.proposal = bool(proposal or feedback is not None or tracking)
         self.tracking = bool(tracking)
-        block = (group_block(self.runs_per_call, samples, self.paths, device_count(opts))
-                 if self.proposal and opts.grouped else None)
-        rollout = build_rollout(game, self.paths, opts, proposal=self.proposal, feedback=feedback, tracking=tracking,
-                                block=block)
+        self.block = (group_block(self.runs_per_call, samples, self.paths, device_count(opts))
+                      if self.proposal and opts.grouped else None)
         gather = self._placement if device_count(opts) > 1 else None
         self._np_dtype = np.dtype(dtype)
-        run = _estimate_fn(game, self.runs_per_call, samples, self.paths, opts, rollout, n_plain=n_plain,
-                           proposal=self.proposal, feedback=feedback, per_path=per_path, lam=self.lam,
-                           lam_unaware=self.lam_unaware, gather=gather, tracking=self.tracking)
-        # all per-call inputs travel as one packed uint32 vector, placed (replicated over the
-        # devices) by the jit itself: separate numpy arguments of a multi-device executable each
-        # take JAX's slower Python path before the loops start
-        self._run = jax.jit(run, in_shardings=self._placement, compiler_options=compiler_options(opts))
+
+        def compiled(block):
+            rollout = build_rollout(game, self.paths, opts, proposal=self.proposal, feedback=feedback,
+                                    tracking=tracking, block=block)
+            run = _estimate_fn(game, self.runs_per_call, samples, self.paths, opts, rollout, n_plain=n_plain,
+                               proposal=self.proposal, feedback=feedback, per_path=per_path, lam=self.lam,
+                               lam_unaware=self.lam_unaware, gather=gather, tracking=self.tracking)
+            # all per-call inputs travel as one packed uint32 vector, placed (replicated over the
+            # devices) by the jit itself: separate numpy arguments of a multi-device executable each
+            # take JAX's slower Python path before the loops start
+            return jax.jit(run, in_shardings=self._placement, compiler_options=compiler_options(opts))
+
+        self._compiled = compiled
+        self._run = compiled(self.block)
+        self._run_flat = None  # with blocks: the flat layout for calls with few active runs (compiled when needed)
         width = tracking_width(game) if tracking else game.k
         self.zero_alpha = jax.device_put(jnp.zeros((runs, game.steps, width), dtype) if self.proposal
                                          else jnp.zeros((1, 1, game.k), dtype), self._placement)
@@ -275,10 +283,18 @@ class Estimator:
             # the packed input's layout is fixed at compile time: a wrong shape would be misread
             raise ValueError(f"estimator call for {R} run(s) of a {n}-dimensional game needs x {(R, n)}, "
                              f"run_ids {(R,)} and active {(R,)}; got {shapes}")
+        if self.proposal and np.shape(alpha)[0] not in (1, R):
+            raise ValueError(f"alpha must hold one table or one per run ({R}), got {np.shape(alpha)[0]}")
         packed = pack_inputs(x, k0, run_ids, active, key, self._np_dtype)
         if getattr(alpha, "sharding", None) != self._placement:
             alpha = jax.device_put(alpha, self._placement)
-        return self._run(packed, alpha)
+        run = self._run
+        if self.block and 2 * int(np.sum(active)) < R:
+            # a block of an inactive run costs its width at every step; a flat set drops those paths
+            if self._run_flat is None:
+                self._run_flat = self._compiled(None)
+            run = self._run_flat
+        return run(packed, alpha)
 
     def __call__(self, x, k0, run_ids, active, key, alpha=None):
         alpha = self.zero_alpha if alpha is None else alpha
@@ -310,8 +326,8 @@ def _packing(active: np.ndarray, sub: int) -> tuple[np.ndarray, np.ndarray]:
     R = active.size
     everything = (np.arange(R), np.arange(R))
     on = np.flatnonzero(active)
-    calls = -(-max(on.size, 1) // sub)
-    if calls >= -(-R // sub) or on.size >= calls * sub:
+    calls = -(-(on.size + 1) // sub)  # the active runs and a spare slot
+    if calls >= -(-R // sub):
         return everything
     off = np.flatnonzero(~active)
     order = np.concatenate([on, off])[: calls * sub]

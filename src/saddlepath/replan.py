@@ -76,7 +76,6 @@ class Replanner:
         #: each run's ESS threshold (a share of its paths): ``replan_ess_fraction``, or half the ESS share
         #: its plan had when last tried against a new one, where that is lower
         self.ess_floor = np.full(slots, self.ess_min)
-        self.last_ess = np.full(slots, np.nan)
         #: the ESS shares of the decisions since the last checkpoint (one decision's ESS is noisy: the
         #: test reads their median)
         self.window = np.full((slots, int(self.settings.replan_every)), np.inf)
@@ -89,8 +88,7 @@ class Replanner:
         for the checkpoint's test."""
         nominal = self.reference[:, step]
         dev = np.max(np.abs(np.asarray(x, float)[:, self.coords] - nominal[:, self.coords]), axis=1)
-        self.last_ess = np.asarray(ess, float) / samples
-        self.window[:, step % self.window.shape[1]] = np.nan_to_num(self.last_ess, nan=np.inf)
+        self.window[:, step % self.window.shape[1]] = np.nan_to_num(np.asarray(ess, float) / samples, nan=np.inf)
         self.marked |= np.asarray(alive, bool) & (dev > self.radius)
 
     def maybe_replan(self, x, step: int, alive, run_ids, key, samples: int, estimate) -> None:
@@ -106,7 +104,8 @@ class Replanner:
         every = int(self.settings.replan_every)
         if step == 0 or step % every or step >= self.game.steps - 1:
             return
-        low = np.median(self.window, axis=1) < self.ess_floor  # the median decision since the last checkpoint
+        median = np.median(self.window, axis=1)  # the median decision since the last checkpoint
+        low = median < self.ess_floor
         self.window[:] = np.inf
         todo = (self.marked | low) & np.asarray(alive, bool)
         if not todo.any():
@@ -114,7 +113,7 @@ class Replanner:
         t_start = time.perf_counter()
         x = np.asarray(x, float)
         planned, ok = self._plan(x, step, todo)
-        kept_ess = self.last_ess.copy()  # the ESS share of the plan each run has after this checkpoint
+        kept_ess = np.where(np.isfinite(median), median, np.nan)  # the ESS share of the plan each run keeps
         if ok.any():
             candidate = self.tables.copy()
             candidate[ok, step:] = planned[ok, step:]
@@ -129,7 +128,7 @@ class Replanner:
             kept_ess[ok] = np.where(better, new[self.ess_key], old[self.ess_key])[ok] / samples
         # the ESS test now asks for a fall to half the kept plan's share: where a re-plan could not beat
         # it, a state whose weights are as spread as at this checkpoint would only repeat the attempt
-        self.ess_floor[todo] = np.minimum(self.ess_min, 0.5 * np.nan_to_num(kept_ess[todo], nan=self.ess_min))
+        self.ess_floor[todo] = np.minimum(self.ess_min, 0.5 * np.nan_to_num(kept_ess[todo], nan=np.inf))
         seconds = time.perf_counter() - t_start
         self.plan_seconds[todo, step] = seconds / todo.sum()
         self.marked &= ~todo

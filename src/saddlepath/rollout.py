@@ -12,7 +12,9 @@ Design (see the docs' engine page):
   that runs only the remaining ``N − k0`` steps: a shrinking horizon never
   recompiles;
 * paths that have exited stop costing work: the batch is compacted (alive paths
-  first) and halved whenever at most half of it is still alive;
+  first) and halved whenever at most half of it is still alive (a batch kept in equal blocks of
+  one proposal group each, ``block``: every block at once, when no block has more alive paths
+  than the next block width; the blocks carry their dead paths until then);
 * the noise is counter-based (:mod:`saddlepath.random`): a path's numbers depend
   only on ``(key, id, step)``, so compaction and sharding do not change results;
 * the batch is sharded over all local devices with ``shard_map`` (the CPU's
@@ -499,7 +501,8 @@ class _PathKernel:
     def compacting_loop(self, state: PathState, start_step, key, alpha):
         """Run the steps from ``start_step`` until every path has exited or reached T, over
         working sets of shrinking ``widths``: a level ends when at most the next width is still
-        alive, and its alive paths move, in order, into the next level's working set."""
+        alive, and its alive paths move, in order, into the next level's working set (in blocks: when
+        no block has more alive paths than the next block width, each block's into its own)."""
         result = PathResult(x=state.x, alive=state.alive, running_cost=state.running_cost, log_lr=state.log_lr)
         step = jnp.asarray(start_step, jnp.int32)
         N, G = self.steps, self.groups
@@ -596,7 +599,7 @@ def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = 
     returns in ``RolloutOutput.sums`` the per-step sums, for each group ``g < G``,
     over the paths of the group still running at that step, of ``weight·ε``,
     ``weight`` and ``weight·c`` (what a cross-entropy update of an open-loop
-    proposal needs; paths with ``alive0`` False cost nothing after compaction).
+    proposal needs; paths with ``alive0`` False cost nothing after compaction, in the flat layout).
 
     ``block`` (with ``proposal=True``): the batch lies on the devices in equal blocks of ``block``
     paths of one group each (:func:`group_block`, with ``group`` the block index): the table rows
