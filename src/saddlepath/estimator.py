@@ -285,11 +285,12 @@ class Estimator:
                              f"run_ids {(R,)} and active {(R,)}; got {shapes}")
         if self.proposal and np.shape(alpha)[0] not in (1, R):
             raise ValueError(f"alpha must hold one table or one per run ({R}), got {np.shape(alpha)[0]}")
+        active = np.asarray(active, bool)
         packed = pack_inputs(x, k0, run_ids, active, key, self._np_dtype)
         if getattr(alpha, "sharding", None) != self._placement:
             alpha = jax.device_put(alpha, self._placement)
         run = self._run
-        if self.block and 2 * int(np.sum(active)) < R:
+        if self.block and 2 * int(active.sum()) < R:
             # a block of an inactive run costs its width at every step; a flat set drops those paths
             if self._run_flat is None:
                 self._run_flat = self._compiled(None)

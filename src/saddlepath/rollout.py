@@ -250,7 +250,7 @@ def group_block(runs: int, samples: int, paths: int, devices: int) -> int | None
     divided by the block, and the engine reads a proposal's table rows by broadcasting instead of a
     per-path gather."""
     local = paths // devices
-    if paths != runs * samples or not runs or not samples or paths % devices or not local:
+    if paths != runs * samples or not runs or not samples or paths % devices:
         return None
     if local % samples == 0:
         return samples
@@ -267,32 +267,23 @@ def _block_widths(block: int, groups: int, opts: EngineOptions) -> list[int]:
     return ws
 
 
-def _alive_first_grouped(alive, groups: int, width: int):
-    """:func:`_alive_first` within each of ``groups`` equal blocks of the working set: the indices of
-    a working set of ``groups`` blocks of ``width``, block ``g`` holding block ``g``'s alive entries
-    first, in order (a block's surplus dead entries are dropped; never an alive one, since a level
-    ends only when every block has at most ``width`` alive)."""
+def _alive_first(alive, width: int, groups: int = 1):
+    """Indices of the first ``width`` entries of a stable partition, alive entries first; with
+    ``groups`` equal blocks, the same within each block: block ``g`` of the ``groups × width``
+    result holds block ``g``'s alive entries first, in order (a block's surplus dead entries are
+    dropped; never an alive one, since a level ends only when every block has at most ``width``
+    alive).
+
+    The same order as ``argsort(~alive, stable=True)[:width]`` per block, by a prefix sum and a
+    scatter: O(P), cheaper than XLA's CPU sort."""
     a = alive.reshape(groups, -1).astype(jnp.int32)
     W = a.shape[1]
-    before_alive = jnp.cumsum(a, axis=1) - a
+    before_alive = jnp.cumsum(a, axis=1) - a  # alive entries before this one in its block
     before_dead = jnp.arange(W, dtype=jnp.int32)[None, :] - before_alive
     pos = jnp.where(a > 0, before_alive, jnp.sum(a, axis=1, keepdims=True) + before_dead)
     target = jnp.arange(groups, dtype=jnp.int32)[:, None] * width + pos
     target = jnp.where(pos < width, target, groups * width).reshape(-1)
-    src = jnp.arange(groups * W, dtype=jnp.int32)
-    return jnp.zeros(groups * width, jnp.int32).at[target].set(src, mode="drop")
-
-
-def _alive_first(alive, width: int):
-    """Indices of the first ``width`` entries of a stable partition, alive entries first.
-
-    The same order as ``argsort(~alive, stable=True)[:width]``, by a prefix sum and a
-    scatter: O(P), cheaper than XLA's CPU sort."""
-    a = alive.astype(jnp.int32)
-    before_alive = jnp.cumsum(a) - a  # alive entries before this one
-    before_dead = jnp.arange(alive.shape[0], dtype=jnp.int32) - before_alive
-    pos = jnp.where(alive, before_alive, jnp.sum(a) + before_dead)
-    return jnp.zeros(width, jnp.int32).at[pos].set(jnp.arange(alive.shape[0], dtype=jnp.int32), mode="drop")
+    return jnp.zeros(groups * width, jnp.int32).at[target].set(jnp.arange(groups * W, dtype=jnp.int32), mode="drop")
 
 
 def _take(state: PathState, order) -> PathState:
@@ -509,15 +500,15 @@ class _PathKernel:
         sums = (dict(num=jnp.zeros((G, N, self.noise_dim), self.dtype), den=jnp.zeros((G, N), self.dtype),
                      dc=jnp.zeros((G, N), self.dtype)) if G else {})
         widths = self.group_widths if self.block_groups else self.widths
-        G = self.block_groups
+        blocks = max(self.block_groups, 1)  # a flat working set is one block
         for i in range(len(widths)):
             next_width = widths[i + 1] if i + 1 < len(widths) else 0
 
             def cond(carry, next_width=next_width):
                 at, now, _ = carry
                 alive = now.alive.astype(jnp.int32)
-                if G and next_width:  # the fullest group decides
-                    count = jnp.max(jnp.sum(alive.reshape(G, -1), axis=1))
+                if blocks > 1 and next_width:  # the fullest block decides
+                    count = jnp.max(jnp.sum(alive.reshape(blocks, -1), axis=1))
                 else:
                     count = jnp.sum(alive)
                 return (at < N) & (count > next_width)
@@ -525,9 +516,7 @@ class _PathKernel:
             step, state, sums = lax.while_loop(cond, lambda carry: self.loop_body(carry, key, alpha), (step, state, sums))
             result = _write_back(result, state)
             if next_width:
-                order = (_alive_first_grouped(state.alive, G, next_width) if G
-                         else _alive_first(state.alive, next_width))
-                state = _take(state, order)
+                state = _take(state, _alive_first(state.alive, next_width, blocks))
         return result, sums
 
     def run(self, x, alive, ids, start_step, key, alpha, group, coef, weight):
