@@ -272,6 +272,7 @@ class Estimator:
         self._compiled = compiled
         self._run = compiled(self.block)
         self._run_flat = None  # with blocks: the flat layout for calls with few active runs (compiled when needed)
+        self._tables = None  # (alpha, {pick: its rows, placed}) of the last sub-batched call (_tables_of)
         width = tracking_width(game) if tracking else game.k
         self.zero_alpha = jax.device_put(jnp.zeros((runs, game.steps, width), dtype) if self.proposal
                                          else jnp.zeros((1, 1, game.k), dtype), self._placement)
@@ -304,18 +305,34 @@ class Estimator:
             return self._call(x, k0, run_ids, active, key, alpha)
         x, run_ids, active = np.asarray(x), np.asarray(run_ids), np.asarray(active, bool)
         order, back = _packing(active, sub)
-        alpha = jnp.asarray(alpha) if self.proposal else alpha
         parts = []
         for i in range(0, order.size, sub):
             j = min(i + sub, order.size)
             pick = order[np.minimum(np.arange(i, i + sub), j - 1)]  # the last sub-batch repeats its last run…
             act = active[pick] & (np.arange(i, i + sub) < j)  # …inactive
-            out = self._call(x[pick], k0, run_ids[pick], act, key, alpha[pick] if self.proposal else alpha)
+            out = self._call(x[pick], k0, run_ids[pick], act, key, self._tables_of(alpha, pick))
             # one sub-batch at a time: each is sharded over the host devices, which meet in an
             # all-gather; several in flight at once can take every thread of the CPU client's
             # pool with one device's half each and wait for each other forever (a deadlock)
-            parts.append(jax.block_until_ready(out))
-        return {name: jnp.concatenate([p[name] for p in parts])[back] for name in parts[0]}
+            parts.append(jax.device_get(out))
+        # joined on the host: a device gather per output would cost more than the sub-batch's call
+        return {name: np.concatenate([p[name] for p in parts])[back] for name in parts[0]}
+
+    def _tables_of(self, alpha, pick: np.ndarray):
+        """The rows ``pick`` of the per-run tables ``alpha``, placed for a call; kept while ``alpha``
+        is the same array (a closed loop passes the same tables until it re-plans), so a decision does
+        not gather and copy them to every device again."""
+        if not self.proposal or np.shape(alpha)[0] == 1:
+            return alpha
+        if self._tables is None or self._tables[0] is not alpha:
+            self._tables = (alpha, {})  # holding alpha keeps its id from being reused
+        parts = self._tables[1]
+        key = pick.tobytes()
+        if key not in parts:
+            if len(parts) > 64:
+                parts.clear()
+            parts[key] = jax.device_put(jnp.asarray(alpha)[pick], self._placement)
+        return parts[key]
 
 
 def _packing(active: np.ndarray, sub: int) -> tuple[np.ndarray, np.ndarray]:

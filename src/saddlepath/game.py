@@ -296,6 +296,18 @@ class Game:
         Raises :class:`LinearizationError` naming the condition that fails."""
         return _linearization_constant(self)
 
+    def rollout_key(self) -> tuple:
+        """What the engine's *uncontrolled* paths and path costs depend on (drift, noise, safe set,
+        ``V``, ``ψ``, ``η``, time grid): games with equal keys, e.g. a game and its
+        :meth:`without_adversary`, share compiled rollouts that take ``λ`` as an input."""
+        def part(v):
+            if v is None or callable(v):
+                return v
+            a = np.asarray(v, float)
+            return (a.shape, a.tobytes())
+        return (self.f, part(self.Sigma), self.safe_set, self.V, self.psi, float(self.eta), float(self.t0),
+                float(self.T), float(self.dt), self.state_dim, self.n, self.k)
+
     def without_adversary(self) -> Game:
         """The single-agent problem the *unaware* agent solves: the same game with ``G_v = 0``."""
         return dataclasses.replace(self, G_v=None, R_v=None, name=f"{self.name} (no adversary)")

@@ -106,6 +106,9 @@ class PathState(NamedTuple):
 
     alive: jax.Array  #: (P,) bool: inside the safe set so far
     coef: jax.Array | None  #: (P,) mixture coefficient ``c`` of the proposal drift (with a proposal)
+    #: (k, P) the proposal drift ``α`` at the path's state and step (with a proposal)
+    drift: jax.Array | None
+    eps: jax.Array | None  #: (k, P) the step's normals (with a proposal)
     margin_grad: jax.Array | None  #: (n, P) gradient of the signed distance at ``x`` (with the bridge)
     group: jax.Array | None  #: (P,) int32 proposal group: the row of ``alpha`` (with a proposal)
     ids: jax.Array  #: (P,) uint32 path ids, which pick the noise
@@ -202,7 +205,7 @@ def _const_matvec_rows(A: np.ndarray, v) -> list:
 
 def _const_matvec(A: np.ndarray, v, dtype):
     """``A @ v`` (see :func:`_const_matvec_rows`) stacked, zero rows included."""
-    zero = jnp.zeros(v.shape[1:], dtype)
+    zero = jnp.zeros(jnp.shape(v[0]), dtype)
     return jnp.stack([zero if r is None else r for r in _const_matvec_rows(A, v)])
 
 
@@ -379,35 +382,44 @@ class _PathKernel:
         # (cast: a no-op unless JAX's x64 mode promotes float32 dynamics or sets to float64)
         return x_next.astype(self.dtype), sigma_paths
 
-    def girsanov(self, x_next, state: PathState, x, t, step, eps, live, alpha, sigma_paths):
-        """The proposal's drift added to the plain step and the Girsanov increment of the log
-        likelihood ratio, ``log dP/dQ_α = −αᵀε√Δ − (c − ½)‖α‖²Δ``, for the running paths."""
-        row = self.table_rows(alpha, state, step, x.shape[1])  # (width, P)
-        alpha_paths = tracking_drift(row, x, self.noise_dim, self.n) if self.tracking else row  # (k, P)
+    def proposal_drift(self, x, t, step, state: PathState, alpha):
+        """The proposal's drift ``α`` (k, P) at states ``x`` (n, P), time ``t`` and ``step``: the table's
+        (tracking: affine feedback ``a − K x`` of the row's form, :func:`_affine_form`) plus the
+        ``feedback`` proposal's."""
+        row = self.table_rows(alpha, state, step, x.shape[1])  # rows of (P,)
+        drift = _affine_drift_rows(row, x, self.noise_dim, self.n) if self.tracking else row  # k rows (P,)
         if self.feedback is not None:
-            alpha_paths = alpha_paths + self.feedback(x, t).astype(self.dtype)
-        # α drift in the noise channel (scaled by the path's mixture coefficient) and its Girsanov log-weight
-        c = state.coef
-        x_next = x_next + self.noise_matvec(alpha_paths * c[None], sigma_paths) * self.dt
-        increment = (-_rowsum(alpha_paths * eps) * self.sqrt_dt
-                     - (c - 0.5) * _rowsum(alpha_paths * alpha_paths) * self.dt)
+            fb = self.feedback(x, t).astype(self.dtype)
+            drift = [a + fb[j] for j, a in enumerate(drift)]
+        return jnp.stack(drift)
+
+    def girsanov(self, x_next, state: PathState, eps, live, sigma_paths):
+        """The proposal's drift (the carried ``state.drift``) added to the plain step and the Girsanov
+        increment of the log likelihood ratio, ``log dP/dQ_α = −αᵀε√Δ − (c − ½)‖α‖²Δ``, for the
+        running paths."""
+        a, c = state.drift, state.coef
+        x_next = x_next + self.noise_matvec(a * c[None], sigma_paths) * self.dt
+        increment = -_rowsum(a * eps) * self.sqrt_dt - (c - 0.5) * _rowsum(a * a) * self.dt
         return x_next, state.log_lr + jnp.where(live, increment, 0.0)
 
-    def table_rows(self, alpha, state: PathState, step, paths: int):
-        """Each path's row of the proposal table at ``step``, ``(width, P)``: the one row broadcast for
-        a one-run table; in a grouped working set its group's row broadcast over the group's block
-        (the device's first group is its first path's); else a gather by the path's group."""
+    def table_rows(self, alpha, state: PathState, step, paths: int) -> list:
+        """Each path's row of the proposal table at ``step``, as ``width`` vectors (P,): the one row
+        broadcast for a one-run table; in a grouped working set its group's row broadcast over the
+        group's block (the device's first group is its first path's); else a gather by the path's
+        group.  Column by column, so that each broadcast fuses into its consumers rather than being
+        written out as a (width, P) array every step."""
         at = jnp.minimum(step, self.steps - 1)
+        form = (lambda r: _affine_form(r, self.noise_dim, self.n)) if self.tracking else (lambda r: r)  # noqa: E731
         if alpha.shape[0] == 1:  # one table (one run): every path's row
-            row = lax.dynamic_index_in_dim(alpha[0], at, axis=0, keepdims=False).astype(self.dtype)
-            return jnp.broadcast_to(row[:, None], (row.shape[0], paths))
+            row = form(lax.dynamic_index_in_dim(alpha[0], at, axis=0, keepdims=False).astype(self.dtype))
+            return [jnp.broadcast_to(row[j], (paths,)) for j in range(row.shape[0])]
         if not self.block_groups:
-            return alpha[state.group, at].astype(self.dtype).T
+            rows = form(alpha[state.group, at].astype(self.dtype))  # (P, width)
+            return [rows[:, j] for j in range(rows.shape[1])]
         G = self.block_groups
-        rows = lax.dynamic_slice_in_dim(lax.dynamic_index_in_dim(alpha, at, axis=1, keepdims=False),
-                                        state.group[0], G, axis=0).astype(self.dtype)  # (G, width)
-        width = rows.shape[1]
-        return jnp.broadcast_to(rows.T[:, :, None], (width, G, paths // G)).reshape(width, paths)
+        rows = form(lax.dynamic_slice_in_dim(lax.dynamic_index_in_dim(alpha, at, axis=1, keepdims=False),
+                                             state.group[0], G, axis=0).astype(self.dtype))  # (G, width)
+        return [jnp.broadcast_to(rows[:, j, None], (G, paths // G)).reshape(paths) for j in range(rows.shape[1])]
 
     def exit_test(self, state: PathState, x_next, sigma_paths, key, step):
         """Which paths exit in this step (outside at ``x_next``, or, with the bridge, crossing
@@ -421,25 +433,38 @@ class _PathKernel:
             exits = exits | (u < crossing)
         return exits, margin, margin_grad
 
+    def time(self, step):
+        """``t0 + step Δ`` in the engine's dtype."""
+        return jnp.asarray(self.t0, self.dtype) + step.astype(self.dtype) * jnp.asarray(self.dt, self.dtype)
+
     def step(self, step, state: PathState, key, alpha):
         """Step ``step`` of every path still running; the new state, the step's normals (k, P)
         and which paths ran it (alive and before T)."""
         dtype = self.dtype
-        t = jnp.asarray(self.t0, dtype) + step.astype(dtype) * jnp.asarray(self.dt, dtype)
+        t = self.time(step)
         x, live = state.x, state.alive & (step < self.steps)
-        # materialized once (the barrier keeps XLA from recomputing them in every consumer), row by
-        # row: a stacked (k, P) result is one concatenate fusion, which evaluates each row's
-        # generator separately per output element and vectorizes worse
-        eps = jnp.stack(lax.optimization_barrier(sprandom.normal_rows(key, state.ids, step, self.noise_dim, dtype)))
+        if self.proposal:
+            # carried from the step before (computed there, after the state): a loop carry is the one
+            # value XLA:CPU is sure to materialize, where its fusion would otherwise recompute the
+            # normals and the drift in each of their consumers (it drops optimization barriers)
+            eps = state.eps
+        else:
+            # materialized once (the barrier keeps XLA from recomputing them in every consumer), row by
+            # row: a stacked (k, P) result is one concatenate fusion, which evaluates each row's
+            # generator separately per output element and vectorizes worse
+            eps = jnp.stack(lax.optimization_barrier(sprandom.normal_rows(key, state.ids, step, self.noise_dim, dtype)))
         x_next, sigma_paths = self.euler_maruyama(x, t, eps)
         log_lr = state.log_lr
         if self.proposal:
-            x_next, log_lr = self.girsanov(x_next, state, x, t, step, eps, live, alpha, sigma_paths)
+            x_next, log_lr = self.girsanov(x_next, state, eps, live, sigma_paths)
         running_cost = state.running_cost + jnp.where(live, self.state_cost(x, t) * self.dt, 0.0)
         x_next = lax.optimization_barrier(x_next)
         exits, margin, margin_grad = self.exit_test(state, x_next, sigma_paths, key, step)
         new = state._replace(x=jnp.where(live[None], x_next, x), alive=state.alive & ~(live & exits),
                              running_cost=running_cost, log_lr=log_lr)
+        if self.proposal:  # the next step's normals and drift
+            new = new._replace(eps=jnp.stack(sprandom.normal_rows(key, state.ids, step + 1, self.noise_dim, dtype)))
+            new = new._replace(drift=self.proposal_drift(new.x, self.time(step + 1), step + 1, new, alpha))
         if self.bridge:
             new = new._replace(margin=jnp.where(live, margin, state.margin),
                                margin_grad=jnp.where(live[None], margin_grad, state.margin_grad))
@@ -472,7 +497,7 @@ class _PathKernel:
             return self.step_block(carry, key, alpha)
         return lax.fori_loop(0, self.count_every, lambda _, block: self.step_block(block, key, alpha), carry)
 
-    def initial_state(self, x, alive, ids, group, coef, weight) -> PathState:
+    def initial_state(self, x, alive, ids, group, coef, weight, start_step, key, alpha) -> PathState:
         """The working set at the start: the start states (P, n) laid out (n, P); a path
         starting outside the safe set counts as exited."""
         dtype = self.dtype
@@ -486,8 +511,13 @@ class _PathKernel:
             margin = margin_grad = None
         group, coef = (group, coef.astype(dtype)) if self.proposal else (None, None)
         weight = weight.astype(dtype) if self.groups else None
-        return PathState(alive=alive, coef=coef, margin_grad=margin_grad, group=group, ids=ids, log_lr=log_lr,
-                         margin=margin, slot=slot, running_cost=running_cost, weight=weight, x=x)
+        state = PathState(alive=alive, coef=coef, drift=None, eps=None, margin_grad=margin_grad, group=group, ids=ids,
+                          log_lr=log_lr, margin=margin, slot=slot, running_cost=running_cost, weight=weight, x=x)
+        if self.proposal:  # the first step's normals and drift (then carried, see step)
+            step = jnp.asarray(start_step, jnp.int32)
+            state = state._replace(eps=jnp.stack(sprandom.normal_rows(key, ids, step, self.noise_dim, dtype)),
+                                   drift=self.proposal_drift(x, self.time(step), step, state, alpha))
+        return state
 
     def compacting_loop(self, state: PathState, start_step, key, alpha):
         """Run the steps from ``start_step`` until every path has exited or reached T, over
@@ -521,7 +551,7 @@ class _PathKernel:
 
     def run(self, x, alive, ids, start_step, key, alpha, group, coef, weight):
         """The rollout of one device's paths: ``(cost, exited, log_lr, finite, sums)``."""
-        state = self.initial_state(x, alive, ids, group, coef, weight)
+        state = self.initial_state(x, alive, ids, group, coef, weight, start_step, key, alpha)
         result, sums = self.compacting_loop(state, start_step, key, alpha)
         exited = ~result.alive
         term = jnp.where(exited, jnp.asarray(self.eta, self.dtype), self.terminal_cost(result.x))
@@ -551,15 +581,30 @@ def tracking_width(game: Game) -> int:
 
 def tracking_drift(row, x, k: int, n: int):
     """``α = ᾱ_j + K_j (x̄_j − x)`` from tracking-table rows ``(width, P)`` and states ``x (n, P)``:
-    ``(k, P)``, one multiply-add per gain entry (structure of arrays, as the engine's states)."""
-    dev = [row[k + k * n + i] - x[i] for i in range(n)]
+    ``(k, P)``, evaluated as the engine does, ``a − K x`` with ``a = ᾱ + K x̄`` (:func:`_affine_form`)."""
+    form = jnp.moveaxis(_affine_form(jnp.moveaxis(jnp.asarray(row), 0, -1), k, n), -1, 0)
+    return jnp.stack(_affine_drift_rows(form, x, k, n))
+
+
+def _affine_form(rows, k: int, n: int):
+    """Tracking-table rows ``(..., k(1+n)+n)`` as ``(..., k(1+n))``: the offsets ``a = ᾱ + K x̄`` (k)
+    then ``K`` (k·n, row-major), so that ``α = a − K x``: the engine computes ``a`` once per table
+    row, not once per path."""
+    a = [rows[..., c] + sum(rows[..., k + c * n + i] * rows[..., k + k * n + i] for i in range(n))
+         for c in range(k)]
+    return jnp.concatenate([jnp.stack(a, axis=-1), rows[..., k:k + k * n]], axis=-1)
+
+
+def _affine_drift_rows(row, x, k: int, n: int) -> list:
+    """``α = a − K x`` from rows in :func:`_affine_form` (indexable by column) and ``x (n, P)``: ``k``
+    vectors (P,), one multiply-add per gain entry."""
     out = []
     for c in range(k):
         acc = row[c]
         for i in range(n):
-            acc = acc + row[k + c * n + i] * dev[i]
+            acc = acc - row[k + c * n + i] * x[i]
         out.append(acc)
-    return jnp.stack(out)
+    return out
 
 
 def build_rollout(game: Game, paths: int, opts: EngineOptions, proposal: bool = False,

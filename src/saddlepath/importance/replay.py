@@ -43,7 +43,45 @@ class ReplayKernel:
     log-weights and log likelihood ratios; ``moments(...)`` takes those,
     resamples ``replay`` paths per run from the weights and replays them step by step,
     returning the weighted noise sums of the alive paths at every step and the
-    diagnostics."""
+    diagnostics.
+
+    The compiled part is shared by games with the same uncontrolled paths
+    (:meth:`~saddlepath.Game.rollout_key`, e.g. a game and its :meth:`~saddlepath.Game.without_adversary`):
+    ``λ`` and the agent's gains are its inputs."""
+
+    def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
+                 defensive: float = 0.0, feedback: Callable | None = None, tracking: bool = False):
+        self.game, self.runs, self.samples, self.opts = game, runs, samples, opts
+        self.replay = int(replay)
+        self.lam = float(game.lam)
+        key = (game.rollout_key(), runs, samples, opts, self.replay, float(defensive), feedback, bool(tracking))
+        compiled = _SHARED.get(key)
+        if compiled is None:
+            compiled = _SHARED[key] = _ReplayCompiled(game, runs, samples, opts, replay, defensive, feedback, tracking)
+        self.compiled = compiled  # held here: _SHARED keeps it only while some kernel does
+        self.dtype = compiled.dtype
+        gains = control_gains(game)
+        self._agent_gains = jax.jit(jax.vmap(lambda xr, tr: gains(xr, tr)[0], in_axes=(0, None)))
+
+    def weights(self, x, k0, run_ids, active, key, alpha):
+        """Per-path ``(logw, log_lr)`` ``(R, samples)`` of the batch (see the class notes)."""
+        return self.compiled.weights(x, k0, run_ids, active, key, alpha, jnp.asarray(self.lam, self.dtype))
+
+    def moments(self, logw, log_lr, x, k0, run_ids, active, key, alpha):
+        """``(num, den, sq, dc, diagnostics)`` of the batch (see :func:`path_moments`)."""
+        game, dtype = self.game, self.dtype
+        t = jnp.asarray(float(game.t0), dtype) + jnp.asarray(k0, jnp.int32).astype(dtype) * jnp.asarray(float(game.dt),
+                                                                                                       dtype)
+        A_u = self._agent_gains(jnp.asarray(x).astype(dtype), t)  # (R, m, noise_dim)
+        return self.compiled.moments(logw, log_lr, x, k0, run_ids, active, key, alpha,
+                                     jnp.asarray(self.lam, dtype), A_u)
+
+
+_SHARED: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+
+
+class _ReplayCompiled:
+    """The compiled functions of a :class:`ReplayKernel`, for every game with the same rollout."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions, replay: int,
                  defensive: float = 0.0, feedback: Callable | None = None, tracking: bool = False):
@@ -55,18 +93,16 @@ class ReplayKernel:
         self.replay = int(replay)
         self.feedback = feedback
         self.tracking = bool(tracking)
-        self.lam = float(game.lam)
         # one flat working set (no grouped blocks): a refinement often has few of its runs active,
         # and only a flat set shrinks to those
         self._rollout = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, tracking=tracking)
         self._replayer = build_rollout(game, self.padded, opts, proposal=True, feedback=feedback, accumulate=runs,
                                        tracking=tracking)
-        self._gains = control_gains(game)
         co = compiler_options(opts)
         self.weights = jax.jit(self._weights, compiler_options=co)
         self.moments = jax.jit(self._moments, compiler_options=co)
 
-    def _weights(self, x, k0, run_ids, active, key, alpha):
+    def _weights(self, x, k0, run_ids, active, key, alpha, lam):
         R, S, P, dtype = self.runs, self.samples, self.paths, self.dtype
         x = x.astype(dtype)
         xs, ids, valid, group = batch_paths(x, run_ids, active, S, self.padded)
@@ -74,10 +110,10 @@ class ReplayKernel:
         out = self._rollout(xs, valid, ids, k0, key, alpha.astype(dtype), group, coef)
         ok = (valid & out.finite)[:P].reshape(R, S)
         log_lr = mixture_log_lr(out.log_lr[:P], S, self.n_plain).reshape(R, S)
-        logw = jnp.where(ok, -out.cost[:P].reshape(R, S) / self.lam + log_lr, -jnp.inf)
+        logw = jnp.where(ok, -out.cost[:P].reshape(R, S) / lam + log_lr, -jnp.inf)
         return logw, log_lr
 
-    def _diagnostics(self, p, has, logw, log_lr, lse_safe, x, t, k0, key, ids, coef, alpha):
+    def _diagnostics(self, p, has, logw, log_lr, lse_safe, x, t, k0, key, ids, coef, alpha, A_u):
         """The whole sample's IS estimate and, from the same samples, what the plain estimator's
         ESS and u* standard errors would be (see :func:`path_moments`)."""
         game, R, S, dtype = self.game, self.runs, self.samples, self.dtype
@@ -91,7 +127,6 @@ class ReplayKernel:
         lq = 2.0 * logw - log_lr - 2.0 * lse_safe[:, None]  # see path_moments: the plain weights' q_i
         q = jnp.where(has[:, None] & jnp.isfinite(logw), jnp.exp(lq), 0.0)
         cov_plain = jnp.einsum("rs,rsk,rsj->rkj", q, d, d)
-        A_u = jax.vmap(lambda xr, tr: self._gains(xr, tr)[0], in_axes=(0, None))(x, t)  # (R, m, noise_dim)
         u_se = jnp.sqrt(jnp.maximum(jnp.einsum("rck,rkj,rcj->rc", A_u, cov, A_u), 0.0))
         u_se_plain = jnp.sqrt(jnp.maximum(jnp.einsum("rck,rkj,rcj->rc", A_u, cov_plain, A_u), 0.0))
         ess = 1.0 / jnp.maximum(jnp.sum(p * p, axis=1), 1e-30)
@@ -113,7 +148,7 @@ class ReplayKernel:
         drawn = jnp.where(has[:, None] & jnp.isfinite(logw), drawn, 0.0)
         return drawn, distinct
 
-    def _moments(self, logw, log_lr, x, k0, run_ids, active, key, alpha):
+    def _moments(self, logw, log_lr, x, k0, run_ids, active, key, alpha, lam, A_u):
         R, S, P, dtype, replay = self.runs, self.samples, self.paths, self.dtype, self.replay
         x = x.astype(dtype)
         alpha = alpha.astype(dtype)
@@ -127,7 +162,7 @@ class ReplayKernel:
         has = jnp.isfinite(lse) & active
         lse_safe = jnp.where(has, lse, 0.0)
         p = jnp.where(has[:, None], jnp.exp(logw - lse_safe[:, None]), 0.0)  # (R, S)
-        diag = self._diagnostics(p, has, logw, log_lr, lse_safe, x, t, k0, key, ids, coef, alpha)
+        diag = self._diagnostics(p, has, logw, log_lr, lse_safe, x, t, k0, key, ids, coef, alpha, A_u)
         # replay paths resampled from the weights and replayed by the engine itself (same ids, key,
         # proposal, mixture components: the same paths), which sums their noise at every step while
         # they run.  Σ_i p_i h_i ≈ (1/replay) Σ_j h_{i_j} is unbiased for any h, including the noise
@@ -140,7 +175,7 @@ class ReplayKernel:
         out = self._replayer(xs, valid & (w > 0), ids_f, k0, key, alpha, group, coef_f, w)
         # replay check: the replayed paths must reproduce the weights they were drawn with
         log_lr_re = mixture_log_lr(out.log_lr[:P], S, self.n_plain).reshape(R, S)
-        logw_re = -out.cost[:P].reshape(R, S) / self.lam + log_lr_re
+        logw_re = -out.cost[:P].reshape(R, S) / lam + log_lr_re
         mismatch = jnp.max(jnp.where(drawn > 0, jnp.abs(logw_re - logw), 0.0), axis=1)
         diag.update(distinct=distinct, replay_mismatch=mismatch)
         sums = out.sums
