@@ -359,3 +359,23 @@ def test_warm_start_warmup_runs_once(gauss):
         WarmStart(defensive=1.0)
     with pytest.raises(ValueError, match="warmup"):
         WarmStart(warmup=-1)
+
+
+def test_replay_kernel_shared_with_the_unaware_game(pe):
+    """A game and its single-agent game share the compiled replay (same uncontrolled paths); each
+    kernel weighs the paths with its own λ, as the game's own plain estimator does."""
+    single = pe.without_adversary()
+    R, S = 2, 256
+    ka = replay_kernel(pe, R, S, EngineOptions(), 64)
+    ku = replay_kernel(single, R, S, EngineOptions(), 64)
+    assert ku.compiled is ka.compiled and ku.lam != ka.lam
+    x = np.tile(np.asarray(START["pursuit_evasion"], np.float32), (R, 1))
+    ids, active, key = jnp.arange(R, dtype=jnp.uint32), jnp.ones(R, bool), jnp.uint32(5)
+    args = (jnp.asarray(x), jnp.int32(3), ids, active, key, jnp.zeros((R, pe.steps, pe.k), jnp.float32))
+    la, lra = (np.asarray(v) for v in ka.weights(*args))
+    lu, lru = (np.asarray(v) for v in ku.weights(*args))
+    np.testing.assert_array_equal(lra, lru)
+    np.testing.assert_allclose((la - lra) * ka.lam, (lu - lru) * ku.lam, rtol=1e-5, atol=1e-6)  # the same costs S
+    res = get_estimator(single, R, S, EngineOptions(), per_path=True)(x, 3, np.arange(R, dtype=np.uint32),
+                                                                     np.ones(R, bool), 5)
+    np.testing.assert_allclose(np.asarray(res["logw"]), lu, rtol=1e-5, atol=1e-6)

@@ -346,6 +346,17 @@ def _estimator_kwargs(agent: Policy, adversary: Policy) -> dict:
     return {**adversary.estimator_needs(), **agent.estimator_needs()}
 
 
+def _unaware_too(game: Game) -> dict:
+    """``{"unaware": True}`` where the game has an adversary and its single-agent game a λ, else ``{}``."""
+    if not game.l:
+        return {}
+    try:
+        _ = game.without_adversary().lam
+    except ValueError:
+        return {}
+    return {"unaware": True}
+
+
 def _stepper(game: Game, slots: int, samples: int, agent: Policy, adversary: Policy, opts: EngineOptions,
              importance: bool):
     """``(estimator or None, advance)`` for a batch of ``slots`` runs (cached): the estimator gives
@@ -430,7 +441,9 @@ class _Decisions:
         needs = _estimator_kwargs(agent, adversary)
         if isinstance(importance, AutoLoop):
             self.replanner = Replanner(importance, slots, opts, agent.ess_key)
-            self.fixed = get_estimator(game, slots, samples, opts, **needs, proposal=True,
+            # with the unaware agent's estimate too where the game has one: then the aware and the
+            # unaware series of one process (an experiment, a benchmark) share the compiled estimator
+            self.fixed = get_estimator(game, slots, samples, opts, **{**needs, **_unaware_too(game)}, proposal=True,
                                        defensive=float(importance.proposal.defensive), tracking=True)
             self.ess_key = agent.ess_key
         elif isinstance(importance, Proposal):

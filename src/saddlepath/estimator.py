@@ -234,10 +234,11 @@ class Estimator:
     A batch of more paths than ``EngineOptions.batch_limit`` per device is run as
     a sequence of compiled calls on ``runs_per_call`` whole runs each: every run's
     paths are the same, so only the per-run reductions' float rounding can differ
-    from one big call.  Where the active runs fit in fewer calls, only those are made, on the
-    active runs packed first (:func:`_packing`).  A proposal estimator whose runs lie in equal
-    blocks (:attr:`~saddlepath.rollout.EngineOptions.grouped`) runs a call with fewer than half of
-    its runs active in the flat layout (compiled when first needed): the numbers are the same."""
+    from one big call; such a call returns host (NumPy) arrays, joined there.  Where the active
+    runs fit in fewer calls, only those are made, on the active runs packed first
+    (:func:`_packing`).  A proposal estimator whose runs lie in equal blocks
+    (:attr:`~saddlepath.rollout.EngineOptions.grouped`) runs a call with fewer than half of its
+    runs active in the flat layout (compiled when first needed): the numbers are the same."""
 
     def __init__(self, game: Game, runs: int, samples: int, opts: EngineOptions,
                  unaware: bool = False, proposal: bool = False, feedback: Callable | None = None,

@@ -16,7 +16,9 @@ Design (see the docs' engine page):
   one proposal group each, ``block``: every block at once, when no block has more alive paths
   than the next block width; the blocks carry their dead paths until then);
 * the noise is counter-based (:mod:`saddlepath.random`): a path's numbers depend
-  only on ``(key, id, step)``, so compaction and sharding do not change results;
+  only on ``(key, id, step)``, so compaction and sharding do not change results; with a
+  proposal, a step's normals and drift are computed at the end of the step before and carried
+  (XLA:CPU would otherwise recompute them in each consumer);
 * the batch is sharded over all local devices with ``shard_map`` (the CPU's
   host devices here, GPUs there), one independent loop per device;
 * exit between grid points is detected with a Brownian-bridge correction
