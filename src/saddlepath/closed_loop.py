@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -346,15 +347,21 @@ def _estimator_kwargs(agent: Policy, adversary: Policy) -> dict:
     return {**adversary.estimator_needs(), **agent.estimator_needs()}
 
 
+_UNAWARE_TOO: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _unaware_too(game: Game) -> dict:
-    """``{"unaware": True}`` where the game has an adversary and its single-agent game a λ, else ``{}``."""
-    if not game.l:
-        return {}
-    try:
-        _ = game.without_adversary().lam
-    except ValueError:
-        return {}
-    return {"unaware": True}
+    """``{"unaware": True}`` where the game has an adversary and its single-agent game a λ, else ``{}``
+    (once per game: the single-agent game's λ is checked at many states)."""
+    if game not in _UNAWARE_TOO:
+        ok = bool(game.l)
+        if ok:
+            try:
+                _ = game.without_adversary().lam
+            except ValueError:
+                ok = False
+        _UNAWARE_TOO[game] = ok
+    return {"unaware": True} if _UNAWARE_TOO[game] else {}
 
 
 def _stepper(game: Game, slots: int, samples: int, agent: Policy, adversary: Policy, opts: EngineOptions,

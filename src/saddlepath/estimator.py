@@ -300,6 +300,8 @@ class Estimator:
         return run(packed, alpha)
 
     def __call__(self, x, k0, run_ids, active, key, alpha=None):
+        """Per-run estimates (a dict of ``(R, ...)`` arrays): JAX arrays from one compiled call, NumPy
+        arrays where the runs took several (sub-batches, joined on the host)."""
         alpha = self.zero_alpha if alpha is None else alpha
         R, sub = self.runs, self.runs_per_call
         if sub >= R:
@@ -325,9 +327,12 @@ class Estimator:
         not gather and copy them to every device again."""
         if not self.proposal or np.shape(alpha)[0] == 1:
             return alpha
-        if self._tables is None or self._tables[0] is not alpha:
-            self._tables = (alpha, {})  # holding alpha keeps its id from being reused
-        parts = self._tables[1]
+        if not isinstance(alpha, jax.Array):  # a NumPy array may change in place: no cache
+            return jax.device_put(np.asarray(alpha)[pick], self._placement)
+        cached = self._tables
+        if cached is None or cached[0] is not alpha:
+            cached = self._tables = (alpha, {})  # holding alpha keeps its id from being reused
+        parts = cached[1]
         key = pick.tobytes()
         if key not in parts:
             if len(parts) > 64:

@@ -416,7 +416,8 @@ class _PathKernel:
             row = form(lax.dynamic_index_in_dim(alpha[0], at, axis=0, keepdims=False).astype(self.dtype))
             return [jnp.broadcast_to(row[j], (paths,)) for j in range(row.shape[0])]
         if not self.block_groups:
-            rows = form(alpha[state.group, at].astype(self.dtype))  # (P, width)
+            # the form per table row, then the gather per path (of its fewer columns)
+            rows = form(lax.dynamic_index_in_dim(alpha, at, axis=1, keepdims=False).astype(self.dtype))[state.group]
             return [rows[:, j] for j in range(rows.shape[1])]
         G = self.block_groups
         rows = form(lax.dynamic_slice_in_dim(lax.dynamic_index_in_dim(alpha, at, axis=1, keepdims=False),
@@ -451,9 +452,10 @@ class _PathKernel:
             # normals and the drift in each of their consumers (it drops optimization barriers)
             eps = state.eps
         else:
-            # materialized once (the barrier keeps XLA from recomputing them in every consumer), row by
-            # row: a stacked (k, P) result is one concatenate fusion, which evaluates each row's
-            # generator separately per output element and vectorizes worse
+            # row by row: a stacked (k, P) result is one concatenate fusion, which evaluates each row's
+            # generator separately per output element and vectorizes worse.  The barrier asks for
+            # the normals once; XLA:CPU drops it, which costs nothing here (the step is their one
+            # consumer), unlike with a proposal (above)
             eps = jnp.stack(lax.optimization_barrier(sprandom.normal_rows(key, state.ids, step, self.noise_dim, dtype)))
         x_next, sigma_paths = self.euler_maruyama(x, t, eps)
         log_lr = state.log_lr
