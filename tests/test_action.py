@@ -157,6 +157,9 @@ def test_minimum_action_bad_input(linear):
         minimum_action(linear, np.zeros(2), widths=(0.1, 0.05, 0.02, 0.01))
     ma = minimum_action(linear, np.zeros(2), widths=(0.05,), barriers=(1e4,))
     assert ma.action == pytest.approx(ma.cost + ma.kl) and ma.barrier >= 0 and ma.settings["widths"] == [0.05]
+    # array-valued widths and barriers are read like tuples, to the same minimiser
+    ma_np = minimum_action(linear, np.zeros(2), widths=np.array([0.05]), barriers=np.array([1e4]))
+    assert ma_np.settings["widths"] == [0.05] and ma_np.action == ma.action
     with pytest.raises(ValueError, match="precomputed"):
         tracking_proposal(linear, np.zeros(2), ma=ma, clearance=0.1)
     with pytest.raises(ValueError, match="starts at"):

@@ -123,6 +123,15 @@ def test_unicycle_single_agent_lambda():
     assert g.lam == pytest.approx(0.01, rel=1e-9)
 
 
+def test_lambda_first_asked_for_under_a_trace():
+    # λ is checked with NumPy at sampled states: asked for inside jit it is still a plain float
+    import jax
+
+    g = sp.examples.unicycle(gamma2=3.0)
+    assert float(jax.jit(lambda s: s * g.lam)(2.0)) == pytest.approx(0.03, rel=1e-6)
+    assert isinstance(g.lam, float)
+
+
 @pytest.mark.parametrize(
     "rv2, sigma2, expected",
     [(2.0, 0.2, 0.4), (2.0, 0.1, 0.2), (5.0, 0.2, 0.25), (1.25, 0.2, 1.0), (4.0, 0.3, 0.4)],

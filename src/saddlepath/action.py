@@ -139,6 +139,7 @@ def minimum_action(game: Game, x, k0: int = 0, *, alpha0=None, widths=(0.05, 0.0
     k0 = int(k0)
     if not 0 <= k0 < N:
         raise ValueError(f"k0 must be in [0, {N}), got {k0}")
+    widths = tuple(float(h) for h in np.ravel(widths))
     if not widths or any(not (np.isfinite(h) and h > 0) for h in widths):
         raise ValueError(f"widths must be positive numbers, got {widths}")
     a = np.zeros((N - k0, noise_dim))

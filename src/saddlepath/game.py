@@ -293,8 +293,10 @@ class Game:
     def lam(self) -> float:
         """The constant ``λ > 0`` of Assumption 1, checked at many (x, t).
 
-        Raises :class:`LinearizationError` naming the condition that fails."""
-        return _linearization_constant(self)
+        Raises :class:`LinearizationError` naming the condition that fails.  Evaluated eagerly even
+        when first asked for under a JAX trace (it samples states with NumPy)."""
+        with jax.ensure_compile_time_eval():
+            return _linearization_constant(self)
 
     def rollout_key(self) -> tuple:
         """What the engine's *uncontrolled* paths and path costs depend on (drift, noise, safe set,
