@@ -234,3 +234,6 @@ def test_one_dimensional_lambdas():
     g = Game(**{**one, "R_u": 1.0}, G_v=[[1.0]], R_v=3.0)
     assert g.lam == pytest.approx(0.09 / (1 - 1 / 3), rel=1e-9)
     assert g.without_adversary().lam == pytest.approx(0.09, rel=1e-9)
+    # one single-agent game per game, so its λ is checked once; replace() makes a new one
+    assert g.without_adversary() is g.without_adversary()
+    assert g.replace(eta=2.0).without_adversary() is not g.without_adversary()

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -347,21 +346,15 @@ def _estimator_kwargs(agent: Policy, adversary: Policy) -> dict:
     return {**adversary.estimator_needs(), **agent.estimator_needs()}
 
 
-_UNAWARE_TOO: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
 def _unaware_too(game: Game) -> dict:
-    """``{"unaware": True}`` where the game has an adversary and its single-agent game a λ, else ``{}``
-    (once per game: the single-agent game's λ is checked at many states)."""
-    if game not in _UNAWARE_TOO:
-        ok = bool(game.l)
-        if ok:
-            try:
-                _ = game.without_adversary().lam
-            except ValueError:
-                ok = False
-        _UNAWARE_TOO[game] = ok
-    return {"unaware": True} if _UNAWARE_TOO[game] else {}
+    """``{"unaware": True}`` where the game has an adversary and its single-agent game a λ, else ``{}``."""
+    if not game.l:
+        return {}
+    try:
+        _ = game.without_adversary().lam  # cached on the game: the estimator reads it again
+    except ValueError:
+        return {}
+    return {"unaware": True}
 
 
 def _stepper(game: Game, slots: int, samples: int, agent: Policy, adversary: Policy, opts: EngineOptions,

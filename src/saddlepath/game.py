@@ -311,7 +311,12 @@ class Game:
                 float(self.T), float(self.dt), self.state_dim, self.n, self.k)
 
     def without_adversary(self) -> Game:
-        """The single-agent problem the *unaware* agent solves: the same game with ``G_v = 0``."""
+        """The single-agent problem the *unaware* agent solves: the same game with ``G_v = 0``
+        (one per game, so that its λ is checked once)."""
+        return self._without_adversary
+
+    @cached_property
+    def _without_adversary(self) -> Game:
         return dataclasses.replace(self, G_v=None, R_v=None, name=f"{self.name} (no adversary)")
 
     def replace(self, **changes) -> Game:
