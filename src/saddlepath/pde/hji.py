@@ -76,7 +76,7 @@ import scipy.sparse.linalg as sla
 from ..game import Game
 from .evaluate import functions_of
 from .grid import Grid, build_grid, build_stencils
-from .solution import GridField, _time_lerp
+from .solution import GridField, _time_lerp, controls_by_time
 from .solver import (
     _PROBE_FRACTIONS,
     DEFAULT_STORE_BYTES,
@@ -711,11 +711,7 @@ class HJISolution(GridField):
         X = x.reshape(-1, self.grid.n)
         dJ = np.asarray(self.grad_value(X, t)).reshape(-1, self.grid.n)
         tt = np.broadcast_to(np.asarray(self.times[0] if t is None else t, dtype=float), lead).reshape(-1)
-        u = np.zeros((X.shape[0], self.game.m))
-        v = np.zeros((X.shape[0], self.game.l))
-        for tv in np.unique(tt):
-            sel = np.flatnonzero(tt == tv)
-            u[sel], v[sel] = self.controls_from_gradient(X[sel], float(tv), dJ[sel])
+        u, v = controls_by_time(self.controls_from_gradient, X, tt, dJ, self.game.m, self.game.l)
         return u.reshape(*lead, self.game.m), v.reshape(*lead, self.game.l)
 
     def policy(self, X, t: float) -> tuple[np.ndarray, np.ndarray]:

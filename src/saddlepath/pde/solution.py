@@ -127,6 +127,18 @@ def _time_lerp(times: np.ndarray, arr: np.ndarray, t: float) -> np.ndarray:
     return (1 - w) * arr[j] + w * arr[j + 1]
 
 
+def controls_by_time(controls_from_gradient, X: np.ndarray, tt: np.ndarray, dJ: np.ndarray, m: int,
+                     l: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(u (P, m), v (P, l))`` at states ``X (P, n)`` and times ``tt (P,)`` from ``∇J (P, n)``:
+    ``controls_from_gradient(X, t, dJ)`` called once per distinct time."""
+    u = np.zeros((X.shape[0], m))
+    v = np.zeros((X.shape[0], l))
+    for tv in np.unique(tt):
+        sel = np.flatnonzero(tt == tv)
+        u[sel], v[sel] = controls_from_gradient(X[sel], float(tv), dJ[sel])
+    return u, v
+
+
 class GridSolution(GridField):
     """The PDE solution ``ξ`` of a game on a grid, with ``J`` and the saddle point.
 
@@ -240,11 +252,7 @@ class GridSolution(GridField):
         tt = np.broadcast_to(np.asarray(self.times[0] if t is None else t, dtype=float), lead).reshape(-1)
         for tv in np.unique(tt):
             self.check_layer(X[tt == tv], float(tv))
-        u = np.zeros((X.shape[0], self.game.m))
-        v = np.zeros((X.shape[0], self.game.l))
-        for tv in np.unique(tt):
-            sel = np.flatnonzero(tt == tv)
-            u[sel], v[sel] = self.controls_from_gradient(X[sel], float(tv), dJ[sel])
+        u, v = controls_by_time(self.controls_from_gradient, X, tt, dJ, self.game.m, self.game.l)
         return u.reshape(*lead, self.game.m), v.reshape(*lead, self.game.l)
 
     def node_gradient_value(self, t: float) -> tuple[np.ndarray, np.ndarray]:
