@@ -83,6 +83,7 @@ from .solver import (
     _cross_pairs,
     _diffusion,
     _far_fn,
+    _level_store,
     _maybe_constant,
     _store_levels,
     _varies_in_time,
@@ -520,21 +521,7 @@ class _Marcher:
 def _march(grid: Grid, marcher: _Marcher, times: np.ndarray, scheme: str, rannacher: int,
            levels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """March from ``T`` to ``t0``; node values and gradients at the stored ``levels``."""
-    slot = {int(k): j for j, k in enumerate(levels)}
-    values = np.empty((levels.size, grid.size))
-    grads = np.empty((levels.size, grid.size, grid.n))
-    template = np.full(grid.size, marcher.eta)
-
-    def store(k: int, u: np.ndarray) -> None:
-        j = slot.get(k)
-        if j is None:
-            return
-        full = values[j]
-        full[:] = template
-        full[grid.far] = marcher.far(float(times[k]))
-        full[grid.unknown] = u
-        grads[j] = grid.gradient(full, marcher.eta)
-
+    store, values, grads = _level_store(grid, times, levels, marcher.eta, marcher.far)
     N = times.size - 1
     u = marcher.co.terminal.copy()
     store(N, u)

@@ -106,6 +106,33 @@ def _store_levels(n_levels: int, per_level_bytes: float, store_every: int | None
     return levels
 
 
+def _level_store(grid: Grid, times: np.ndarray, levels: np.ndarray, exit_value: float,
+                 far: Callable[[float], np.ndarray], with_gradient: bool = True):
+    """``(store, values, grads)``: the ``store(k, u)`` callback of a backward march and the arrays it fills.
+
+    ``store(k, u)`` writes the node values at time ``times[k]`` (unknowns ``u``, ``exit_value`` at exit
+    nodes, ``far(t)`` at far nodes) into ``values (L, N)`` and their gradient into ``grads (L, N, n)``
+    (``None`` without ``with_gradient``) when ``k`` is one of the stored ``levels``; otherwise it does nothing."""
+    slot = {int(k): i for i, k in enumerate(levels)}
+    values = np.empty((levels.size, grid.size))
+    grads = np.empty((levels.size, grid.size, grid.n)) if with_gradient else None
+    template = np.empty(grid.size)
+    template[grid.exit_mask] = exit_value
+
+    def store(k: int, u: np.ndarray) -> None:
+        j = slot.get(k)
+        if j is None:
+            return
+        full = values[j]
+        full[:] = template
+        full[grid.far] = far(float(times[k]))
+        full[grid.unknown] = u
+        if grads is not None:
+            grads[j] = grid.gradient(full, exit_value)
+
+    return store, values, grads
+
+
 def _far_fn(grid: Grid, far_value: Any, default: Callable[[np.ndarray], np.ndarray]) -> tuple[Callable, bool]:
     """Far-node values as a function of time, and whether they depend on time."""
     Xf = grid.nodes[grid.far]
@@ -243,23 +270,7 @@ def _backward(game: Game, grid: Grid, times: np.ndarray, *, drift: Callable[[flo
 
     per_level = grid.size * 8.0 * (1 + (grid.n if with_gradient else 0))
     levels = _store_levels(times.size, per_level, store_every, store_bytes)
-    slot = {int(k): i for i, k in enumerate(levels)}
-    values = np.empty((levels.size, grid.size))
-    grads = np.empty((levels.size, grid.size, grid.n)) if with_gradient else None
-    template = np.empty(grid.size)
-    template[grid.exit_mask] = exit_value
-
-    def store(k: int, u: np.ndarray) -> None:
-        j = slot.get(k)
-        if j is None:
-            return
-        full = values[j]
-        full[:] = template
-        full[grid.far] = far(float(times[k]))
-        full[grid.unknown] = u
-        if grads is not None:
-            grads[j] = grid.gradient(full, exit_value)
-
+    store, values, grads = _level_store(grid, times, levels, exit_value, far, with_gradient)
     t_setup = time.perf_counter() - t_start
     t0_ = time.perf_counter()
     _, stats = march(times, system, u_T, scheme=scheme, rannacher=rannacher, time_dependent=time_dependent,
