@@ -18,15 +18,18 @@ step (the periods are multiples of it, and (b) uses it as ``h``).
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
-import time
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 # isort: off
 import saddlepath as sp  # noqa: F401,E402  (before jax: one host device per core)
 # isort: on
+from _report import timed_report  # noqa: E402
+
 from saddlepath import pde  # noqa: E402
 from saddlepath.examples.interval import interval, interval_failure_probability  # noqa: E402
 
@@ -65,15 +68,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--x", type=float, default=0.0)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
-    t = time.perf_counter()
-    res = table(a.dt, tuple(int(k) for k in a.multiples.split(",")), a.nodes, a.x)
-    res["seconds"] = round(time.perf_counter() - t, 1)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if a.out is not None:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text + "\n")
-    return res
+    return timed_report(lambda: table(a.dt, tuple(int(k) for k in a.multiples.split(",")), a.nodes, a.x), a.out)
 
 
 if __name__ == "__main__":

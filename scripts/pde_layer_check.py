@@ -15,15 +15,17 @@ states.  Prints JSON (and writes it to ``--out``).
 from __future__ import annotations
 
 import argparse
-import json
-import time
+import sys
 import warnings
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 # isort: off
 import saddlepath as sp  # noqa: F401,E402  (before jax)
 # isort: on
 import numpy as np  # noqa: E402
+from _report import timed_report  # noqa: E402
 
 from saddlepath import pde  # noqa: E402
 from saddlepath.examples import interval, pursuit_evasion  # noqa: E402
@@ -73,15 +75,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
-    t = time.perf_counter()
-    res = dict(interval=[row for ratio in (1, 3, 6, 12) for row in interval_rows(ratio)], pursuit_evasion=pe_rows())
-    res["seconds"] = round(time.perf_counter() - t, 1)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if a.out is not None:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text + "\n")
-    return res
+    return timed_report(lambda: dict(interval=[row for ratio in (1, 3, 6, 12) for row in interval_rows(ratio)],
+                                     pursuit_evasion=pe_rows()), a.out)
 
 
 if __name__ == "__main__":
