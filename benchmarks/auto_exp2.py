@@ -26,7 +26,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from calibration import cpu_model  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 X0 = np.array([-0.4, -0.4, 0.0, 0.0])
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import sys
 import time
@@ -39,18 +38,11 @@ from saddlepath._engine.options import EngineOptions  # noqa: E402
 from saddlepath._estimate.estimator import get_estimator  # noqa: E402
 from saddlepath.experiments.predicted import tracking  # noqa: E402  (plain weights are degenerate on the unicycle)
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cpu_model  # noqa: E402
+
 GAMES = {"pe": (sp.examples.pursuit_evasion, {}, (0.3, 0.3)),
          "unicycle": (sp.examples.unicycle, dict(gamma2=2.0), (-0.4, -0.4, 0.0, 0.0))}
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def ours(game, x0, target, samples, repeats, proposal=False):

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -22,21 +22,8 @@ import numpy as np
 import saddlepath as sp  # noqa: I001  (before jax: one host device per core)
 from saddlepath._estimate.estimator import trace_count
 
-
-def rss_mb() -> tuple[float, float]:
-    """The process's resident memory and its peak (MB)."""
-    fields = {}
-    for line in Path("/proc/self/status").read_text().splitlines():
-        key, _, value = line.partition(":")
-        fields[key] = value
-    return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import cpu_model, rss_mb  # noqa: E402
 
 
 def main() -> None:

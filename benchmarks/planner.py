@@ -30,7 +30,7 @@ from saddlepath._planning.auto import auto_scales  # noqa: E402
 from saddlepath._planning.planner import plan_batch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from calibration import cpu_model  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 X0 = np.array([-0.4, -0.4, 0.0, 0.0])
 

@@ -33,7 +33,7 @@ from saddlepath.examples.unicycle import unicycle
 from saddlepath.sets import Box
 
 sys.path.insert(0, str(Path(__file__).parent))
-from calibration import cpu_model  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 
 def main() -> None:

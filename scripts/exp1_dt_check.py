@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 from saddlepath.experiments.predicted import compare, predicted_failure  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
-from calibration import cpu_model  # noqa: E402
+from _common import cpu_model  # noqa: E402
 
 X0 = np.array([-0.4, -0.4, 0.0, 0.0])
 
