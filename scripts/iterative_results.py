@@ -81,16 +81,38 @@ def closed_loop() -> dict:
                 seconds=time.perf_counter() - t)
 
 
+#: the settings under which the cross-axes iteration converges (docs/iterative.md, "Cross-axes")
+CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5, picard_tail=0.05)
+
+
+def _cross_grid(game):
+    return pde.solve_hji(game, [(-1, 1)] * 2, (65, 65), time_steps=32, scheme="tr-bdf2")
+
+
 def cross_axes() -> dict:
     game = examples.cross_axes()
-    h = pde.solve_hji(game, [(-1, 1)] * 2, (65, 65), time_steps=32, scheme="tr-bdf2")
+    h = _cross_grid(game)
+    fine = pde.solve_hji(game, [(-1, 1)] * 2, (129, 129), time_steps=64, scheme="tr-bdf2")
     out = {}
     for x in [examples.START["cross-axes"], (0.5, -0.4), (0.0, 0.6)]:
         x = np.asarray(x)
-        s = sp.solve(game, x, samples=20_000, seed=0, method=sp.Iterative(paths=10_000, max_iterations=8))
+        s = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS))
         out[str(x.tolist())] = dict(iterative=_sol(s), values=[hh["value"] for hh in s.history],
-                                    grid_J=float(h.value(x)), grid_u=np.asarray(h.controls(x)[0]).tolist())
-    return dict(settings="Iterative(paths=10000, max_iterations=8), samples=20000; grid 65x65 tr-bdf2", states=out)
+                                    grid_J=float(h.value(x)), grid_u=np.asarray(h.controls(x)[0]).tolist(),
+                                    fine_grid_J=float(fine.value(x)), fine_grid_u=np.asarray(fine.controls(x)[0]).tolist())
+    return dict(settings=f"Iterative(**{CROSS}), samples=50000; grids 65x65 (32 steps) and 129x129 (64 steps), "
+                         "tr-bdf2", states=out)
+
+
+def cross_closed_loop() -> dict:
+    game, x0 = examples.cross_axes(), np.asarray(examples.START["cross-axes"])
+    h = _cross_grid(game)
+    grid_p = float(pde.failure_probability(game, [(-1, 1)] * 2, (65, 65), policy=h.policy, time_steps=32)(x0))
+    t = time.perf_counter()
+    r = sp.simulate(game, x0, runs=300, samples=2_000, seed=0, method=sp.Iterative(**CROSS), progress=False)
+    return dict(x=x0.tolist(), grid_p_fail=grid_p, runs=r.runs, samples=2_000, p_fail=r.failure_probability,
+                ci95=list(r.ci), binomial_se=float(np.sqrt(grid_p * (1 - grid_p) / r.runs)),
+                converged=r.extra["iterative"]["converged"], seconds=time.perf_counter() - t)
 
 
 def cost() -> dict:
@@ -108,7 +130,8 @@ def cost() -> dict:
     return dict(settings="Iterative(paths=20000, max_iterations=10), samples=10000", cases=out)
 
 
-CLAIMS = dict(assumption1=assumption1, strong=strong, closed_loop=closed_loop, cross_axes=cross_axes, cost=cost)
+CLAIMS = dict(assumption1=assumption1, strong=strong, closed_loop=closed_loop, cross_axes=cross_axes,
+              cross_closed_loop=cross_closed_loop, cost=cost)
 
 
 def main() -> None:

@@ -63,7 +63,7 @@ def strong():
 
 
 def test_strong_adversary_value(strong):
-    """Within 3 % of the closed form: the measured error is −1.0 % to −2.2 % over seeds and path
+    """Within 3 % of the closed form: the measured error is −1.1 % to −1.7 % over seeds and path
     counts (docs/iterative.md, Results); the issue asks for 1 %, which the method does not reach.
     The grid reference's convergence to the closed form is tests/test_hji.py's."""
     _, _, sol = strong
@@ -105,17 +105,56 @@ def test_strong_adversary_closed_loop_failure_probability_many_runs(strong):
 
 
 # --------------------------------------------------------------------------- (c) the cross-axes game
+#: the settings the cross-axes iteration converges under (scripts/iterative_results.py, docs/iterative.md)
+CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5, picard_tail=0.05)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason="the iteration diverges on cross-axes (docs/iterative.md, Limitations)", strict=False)
+@pytest.mark.xfail(reason="J at (0.5, -0.4) is 1.4 % below the grid, 6 standard errors: the fit's error is not in "
+                          "them (docs/iterative.md, Limitations)", strict=False)
 def test_cross_axes_against_the_grid():
+    """J and u* at three states against the grid HJI reference; the band is 3 standard errors plus the
+    grid's own error, estimated as the change from 65² to 129² nodes."""
     game = examples.cross_axes()
     h = pde.solve_hji(game, [(-1, 1)] * 2, (65, 65), time_steps=32, scheme="tr-bdf2")
+    fine = pde.solve_hji(game, [(-1, 1)] * 2, (129, 129), time_steps=64, scheme="tr-bdf2")
     for x in [examples.START["cross-axes"], (0.5, -0.4), (0.0, 0.6)]:
         x = np.asarray(x)
-        sol = sp.solve(game, x, samples=20_000, seed=0, method="iterative")
-        assert abs(sol.value - float(h.value(x))) < max(3 * sol.value_stderr, 0.02)
-        u_grid = h.controls(x)[0]
-        assert _within(sol.u[0], u_grid[0], max(sol.u_stderr[0], 0.01))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            sol = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS))
+        J_grid, u_grid = float(fine.value(x)), fine.controls(x)[0]
+        grid_err = abs(J_grid - float(h.value(x)))
+        assert abs(sol.value - J_grid) <= 3 * sol.value_stderr + grid_err, (x, sol.value, J_grid)
+        u_err = abs(u_grid[0] - h.controls(x)[0][0])
+        assert abs(sol.u[0] - u_grid[0]) <= 3 * sol.u_stderr[0] + u_err, (x, sol.u, u_grid)
+
+
+@pytest.mark.slow
+def test_cross_axes_closed_loop_failure_probability():
+    """The closed loop of ``simulate(method=Iterative(**CROSS))`` against the grid's closed loop under its own
+    saddle policy (Kolmogorov), within the runs' binomial error."""
+    game, x0 = examples.cross_axes(), np.asarray(examples.START["cross-axes"])
+    h = pde.solve_hji(game, [(-1, 1)] * 2, (65, 65), time_steps=32, scheme="tr-bdf2")
+    grid_p = float(pde.failure_probability(game, [(-1, 1)] * 2, (65, 65), policy=h.policy, time_steps=32)(x0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = sp.simulate(game, x0, runs=300, samples=2_000, seed=0, method=sp.Iterative(**CROSS), progress=False)
+    se = np.sqrt(grid_p * (1 - grid_p) / r.runs)
+    assert _within(r.failure_probability, grid_p, se), (r.failure_probability, grid_p, se)
+
+
+def test_tail_form_splits_D_by_sign():
+    """Newton along D's positive part, Picard along its negative part: cost ½qᵀ(D₊ − D₋)q ≥ 0, drift −D₊q."""
+    from saddlepath._iterative.augmentation import form_matrices
+
+    R = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+    D = R @ np.diag([0.75, -1.25]) @ R.T
+    C, B = form_matrices(D, "tail")
+    np.testing.assert_allclose(C, R @ np.diag([0.75, 1.25]) @ R.T, atol=1e-12)
+    np.testing.assert_allclose(B, R @ np.diag([0.75, 0.0]) @ R.T, atol=1e-12)
+    np.testing.assert_allclose(form_matrices(-np.eye(2), "tail")[0], form_matrices(-np.eye(2), "picard")[0])
+    assert np.all(form_matrices(-np.eye(2), "tail")[1] == 0)
 
 
 # --------------------------------------------------------------------------- (d) bad input
@@ -142,6 +181,8 @@ def test_bad_arguments_raise():
         sp.Iterative(levels=1)
     with pytest.raises(ValueError, match="tol"):
         sp.Iterative(tol=0.0)
+    with pytest.raises(ValueError, match="damping"):
+        sp.Iterative(damping=0.0)
     with pytest.raises(ValueError, match="lam"):
         sp.solve(game, x0, samples=100, method=sp.Iterative(lam=-1.0))
 

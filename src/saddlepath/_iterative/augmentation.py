@@ -4,13 +4,18 @@ With ``A = ΣΣᵀ`` and ``M = G_uR_u⁻¹G_uᵀ − G_vR_v⁻¹G_vᵀ`` written
 ``−∂_t J = V + fᵀ∇J − ½∇JᵀM∇J + ½tr(A∇²J)`` is Cole–Hopf linear but for ``−½∇JᵀD∇J``.  With
 ``q = ∇Ĵ`` a fitted gradient (:class:`~saddlepath._iterative.basis.LegendreBasis` coefficients, one row
 per step of a table that is a kernel input), the residual becomes one of two linear terms, chosen by
-the row's two *mode* entries ``(a_cost, a_drift)`` (inputs too: both forms share one compilation):
+the row's cost and drift matrices ``(C, B)``: ``dV = ½ qᵀCq``, ``df = −Bq`` (inputs too: every form shares
+one compilation):
 
-* **Picard** ``(−1, 0)``, the issue's form: ``dV = −½ qᵀDq``, no drift: the residual evaluated at ``q``
+* **Picard** ``(−D, 0)``, the issue's form: ``dV = −½ qᵀDq``, no drift: the residual evaluated at ``q``
   and added to the state cost of the *uncontrolled* paths;
-* **Newton** ``(+1, 1)``: ``dV = +½ qᵀDq`` and ``df = −Dq``: the residual linearised at ``q``
+* **Newton** ``(D, D)``: ``dV = +½ qᵀDq`` and ``df = −Dq``: the residual linearised at ``q``
   (``−½pᵀDp ≈ ½qᵀDq − (Dq)ᵀp``), i.e. policy iteration on the part of the players' controls that the
-  Cole–Hopf transform does not absorb, the path integral optimising the rest.
+  Cole–Hopf transform does not absorb, the path integral optimising the rest;
+* **tail** ``(D₊ − D₋, D₊)`` with ``D = D₊ + D₋`` split by the signs of its eigenvalues: Newton along
+  ``D₊`` (the agent's unabsorbed part: a drift away from the exit), Picard along ``D₋`` (no drift towards
+  it), so that the augmented cost ``½qᵀ(D₊ − D₋)q ≥ 0`` and no drift crosses the boundary layer at ``T``;
+  where ``D ≤ 0`` it is the Picard form.
 
 Either way the equation is linear in ``ξ = exp(−J/λ)``, solved by the path integral over
 ``dx = (f + df) dt + Σ dw``, and at ``q = ∇J`` its solution is the HJI solution.  The saddle point from the
@@ -29,10 +34,23 @@ import numpy as np
 from ..game import Augmentation
 from .basis import LegendreBasis
 
-__all__ = ["MODES", "ValueAugmentation"]
+__all__ = ["FORMS", "form_matrices", "ValueAugmentation"]
 
-#: the rows' ``(a_cost, a_drift)`` of the two forms (see the module notes)
-MODES = {"picard": (-1.0, 0.0), "newton": (1.0, 1.0)}
+#: the forms of the residual term (see the module notes)
+FORMS = ("picard", "newton", "tail")
+
+
+def form_matrices(D: np.ndarray, form: str) -> tuple[np.ndarray, np.ndarray]:
+    """The row's cost and drift matrices ``(C, B)`` of ``form`` for ``D`` (symmetric)."""
+    if form == "picard":
+        return -D, np.zeros_like(D)
+    if form == "newton":
+        return D, D
+    if form == "tail":
+        w, U = np.linalg.eigh(0.5 * (D + D.T))
+        plus, minus = (U * np.maximum(w, 0)) @ U.T, (U * np.minimum(w, 0)) @ U.T
+        return plus - minus, plus
+    raise ValueError(f"form must be one of {FORMS}, got {form!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,12 +58,13 @@ class ValueAugmentation(Augmentation):
     """The fitted value's residual term for a game of ``n`` states, ``m``/``l`` controls, ``k`` noises.
 
     The value's fit ``Ĵ = Σ_b c_b P_b(z)`` on the Legendre features of ``z``
-    (:class:`~saddlepath._iterative.basis.LegendreBasis`).  A row holds, in order: the mode
-    ``(a_cost, a_drift)`` (2, :data:`MODES`), the box's centre ``c`` (n) and inverse half widths ``s`` (n),
-    the step's range ``[lo, hi]`` of ``z`` where the fit is trusted (2n; outside it the gradient is the
-    one at the range's nearest point, bounded where a polynomial's would grow), ``D`` (n·n),
-    ``W_u = λR_u⁻¹G_uᵀA⁺Σ`` (m·k), ``W_v = −λR_v⁻¹G_vᵀA⁺Σ`` (l·k), ``N_u = −R_u⁻¹G_uᵀ(I − AA⁺)`` (m·n),
-    ``N_v = R_v⁻¹G_vᵀ(I − AA⁺)`` (l·n), then the step's coefficients ``c`` (basis size)."""
+    (:class:`~saddlepath._iterative.basis.LegendreBasis`).  A row holds, in order: the box's centre
+    ``c`` (n) and inverse half widths ``s`` (n); the step's range ``[lo, hi]`` of ``z`` where the fit is
+    trusted (2n; outside it the gradient is the one at the range's nearest point, bounded where a
+    polynomial's would grow); the form's cost and drift matrices ``C``, ``B`` (n·n each,
+    :func:`form_matrices`); ``W_u = λR_u⁻¹G_uᵀA⁺Σ`` (m·k), ``W_v = −λR_v⁻¹G_vᵀA⁺Σ`` (l·k),
+    ``N_u = −R_u⁻¹G_uᵀ(I − AA⁺)`` (m·n), ``N_v = R_v⁻¹G_vᵀ(I − AA⁺)`` (l·n); then the step's
+    coefficients ``c`` (basis size)."""
 
     n: int
     m: int
@@ -70,7 +89,7 @@ class ValueAugmentation(Augmentation):
     @property
     def _sizes(self) -> list[tuple[str, int]]:
         n, m, l, k = self.n, self.m, self.l, self.k
-        return [("mode", 2), ("c", n), ("s", n), ("lo", n), ("hi", n), ("D", n * n), ("W_u", m * k), ("W_v", l * k),
+        return [("c", n), ("s", n), ("lo", n), ("hi", n), ("C", n * n), ("B", n * n), ("W_u", m * k), ("W_v", l * k),
                 ("N_u", m * n), ("N_v", l * n), ("coef", self.size)]
 
     @property
@@ -108,10 +127,11 @@ class ValueAugmentation(Augmentation):
         n = self.n
         q = self.gradient(x, row)
         o = self.offsets()
-        D, mode = row[o["D"]], row[o["mode"]]
-        Dq = [sum((D[i * n + j] * q[j] for j in range(1, n)), D[i * n] * q[0]) for i in range(n)]
-        quad = sum((q[i] * Dq[i] for i in range(1, n)), q[0] * Dq[0])
-        return (0.5 * mode[0]) * quad, jnp.stack([-mode[1] * v for v in Dq])
+        C, B = row[o["C"]], row[o["B"]]
+        mat = lambda W, i: sum((W[i * n + j] * q[j] for j in range(1, n)), W[i * n] * q[0])  # noqa: E731
+        Cq = [mat(C, i) for i in range(n)]
+        quad = sum((q[i] * Cq[i] for i in range(1, n)), q[0] * Cq[0])
+        return 0.5 * quad, jnp.stack([-mat(B, i) for i in range(n)])
 
     def controls(self, x, t, row, p, sqrt_h):
         o = self.offsets()

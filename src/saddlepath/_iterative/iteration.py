@@ -35,7 +35,7 @@ from .._engine import random as sprandom
 from .._engine.options import EngineOptions, dtype_of
 from .._estimate.estimator import Estimator, trace_count
 from ..game import Game, GameParameters, GameStructure
-from .augmentation import MODES, ValueAugmentation
+from .augmentation import ValueAugmentation, form_matrices
 from .basis import LegendreBasis
 from .design import Linearization, box_of, level_steps, linearization, regression_paths, regression_traces
 
@@ -85,10 +85,11 @@ class Iterative:
     lam_factor: float = 4.0
     picard_tail: float | None = None
     ridge: float = 1e-6
+    damping: float = 1.0
 
     def __post_init__(self):
-        if self.scheme not in MODES:
-            raise ValueError(f"scheme must be one of {tuple(MODES)}, got {self.scheme!r}")
+        if self.scheme not in ("newton", "picard"):
+            raise ValueError(f"scheme must be 'newton' or 'picard', got {self.scheme!r}")
         for name in ("levels", "paths", "max_iterations"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
@@ -102,6 +103,8 @@ class Iterative:
             raise ValueError(f"lam_factor must be a positive number, got {self.lam_factor}")
         if self.picard_tail is not None and not 0 <= float(self.picard_tail) <= 1:
             raise ValueError(f"picard_tail must be None or in [0, 1], got {self.picard_tail}")
+        if not 0 < float(self.damping) <= 1:
+            raise ValueError(f"damping must be in (0, 1], got {self.damping}")
         if not 0 < float(self.tol) < 1:
             raise ValueError(f"tol must be in (0, 1), got {self.tol}")
 
@@ -112,7 +115,7 @@ class Iterative:
         return dict(scheme=self.scheme, degree=self.degree, levels=self.levels, grading=self.grading,
                     paths=self.paths, max_iterations=self.max_iterations, tol=self.tol, anderson=self.anderson,
                     lam=self.lam, iteration_lam=self.iteration_lam, lam_factor=self.lam_factor,
-                    picard_tail=self.picard_tail, ridge=self.ridge)
+                    picard_tail=self.picard_tail, ridge=self.ridge, damping=self.damping)
 
 
 class AugmentedEstimator:
@@ -183,7 +186,8 @@ class _Fitter:
         a = np.clip(np.searchsorted(self.knots, j, side="right") - 1, 0, len(self.knots) - 2)
         w = np.clip((j - self.knots[a]) / (self.knots[a + 1] - self.knots[a]), 0.0, 1.0)[:, None]
         lerp = lambda v: (1 - w) * v[a] + w * v[a + 1]  # noqa: E731
-        constants = {**lin.constants, "mode": np.asarray(MODES[form]), "c": self.c, "s": self.s}
+        C, B = form_matrices(lin.D, form)
+        constants = {**lin.constants, "C": C, "B": B, "c": self.c, "s": self.s}
         return self.aug.table(constants, dict(coef=lerp(coefs), lo=lerp(self.lo), hi=lerp(self.hi)))
 
 
@@ -203,6 +207,7 @@ class IterationResult:
     seconds: float = 0.0
     compilations: int = 0  #: regression-simulator compilations the iteration caused (0 or 1)
     tail_steps: int = 0  #: the last steps where Newton iterations use the Picard form
+    diverged: int = 0  #: the iteration that gave a non-finite value (0: none)
 
     @property
     def iterations(self) -> int:
@@ -223,10 +228,10 @@ class IterationResult:
         Picard form on the last ``picard_tail`` of the horizon)."""
         newton = form == "newton" or (form == "iteration" and self.settings.scheme == "newton")
         table = self.fitter.table(self.coefs, self._lin(form), "newton" if newton else "picard")
-        if form == "iteration" and newton:
-            steps = self.fitter.steps
-            tail = steps - self.tail_steps
-            table[np.arange(steps) >= tail, self.fitter.aug.offsets()["mode"]] = MODES["picard"]
+        if form == "iteration" and newton and self.tail_steps:
+            tail = np.arange(self.fitter.steps) >= self.fitter.steps - self.tail_steps
+            o, (C, B) = self.fitter.aug.offsets(), form_matrices(self._lin(form).D, "tail")
+            table[tail, o["C"]], table[tail, o["B"]] = C.reshape(-1), B.reshape(-1)
         return table
 
     @property
@@ -266,12 +271,13 @@ def _setup(game: Game, settings: Iterative, k0: int) -> IterationResult:
 
 
 def _iteration_lam(lin: Linearization, settings: Iterative) -> float:
-    """The iterations' default λ: ``lam_factor × lam``, but no more than ``1/μ_max`` where a control
-    dominates some noise direction (``μ_max > 0``): a larger λ would make ``D`` positive there, and the
-    augmented cost unbounded below along it."""
+    """The iterations' default λ: ``lam_factor × lam``; for the Picard scheme no more than ``1/μ_max`` where
+    the agent dominates some noise direction (``μ_max > 0``): a larger λ would make ``D`` positive there,
+    and Picard's augmented cost ``−½qᵀDq`` unbounded below along it.  Newton's cost ``½qᵀDq`` takes ``D``
+    of either sign (its tail form splits it, :func:`~saddlepath._iterative.augmentation.form_matrices`)."""
     lam = settings.lam_factor * lin.lam
     top = float(np.max(lin.mu))
-    return min(lam, 1.0 / top) if top > 0 else lam
+    return min(lam, 1.0 / top) if top > 0 and settings.scheme == "picard" else lam
 
 
 def _tail_steps(game: Game, lin: Linearization, k0: int, settings: Iterative) -> int:
@@ -287,7 +293,8 @@ def _tail_steps(game: Game, lin: Linearization, k0: int, settings: Iterative) ->
     var = np.linalg.eigvalsh(lin.A[np.ix_(coords, coords)]).min() if coords else 0.0
     if var <= 1e-12 * max(np.max(np.abs(lin.A)), 1e-300):
         return 0  # no noise across the boundary: no diffusive layer
-    tau = 4.0 * np.linalg.norm(lin.D, 2) * float(game.eta) * game.dt / var
+    push = max(-float(np.linalg.eigvalsh(0.5 * (lin.D + lin.D.T)).min()), 0.0)  # ‖D₋‖: the drift towards the exit
+    tau = 4.0 * push * float(game.eta) * game.dt / var
     return int(min(np.ceil(tau / game.dt), left // 2))
 
 
@@ -329,7 +336,11 @@ class _Map:
             rest = cost[alive[a]] - before[a][alive[a]]
             shift = float(np.min(rest)) if rest.size else 0.0
             F = f.features(P)
-            xi = np.maximum(F @ f.fit(F, np.exp(-(rest - shift) / lam)), 1e-300)  # ξ̂ e^{shift/λ} at the states
+            w = np.exp(-(rest - shift) / lam)
+            # ξ̂ e^{shift/λ} at the states; a conditional mean lies within the range of what is averaged,
+            # and a polynomial that leaves it (a negative ξ̂ where the weights are steep) would give a
+            # J of hundreds of λ there, and a gradient that blows the next iteration up
+            xi = np.clip(F @ f.fit(F, w), w.min(), w.max()) if w.size else w
             new[a] = f.fit(F, shift - lam * np.log(xi))  # Ĵ = −λ log ξ̂, projected onto the features
             points.append(P[:4096])  # (the residual's states: a sample)
         new[0] = new[1]  # the start level has one state: the first level's fit holds from t0
@@ -356,18 +367,25 @@ def iterate(game: Game, x: np.ndarray, k0: int, opts: EngineOptions, settings: I
     for it in range(1, (1 if result.linearization.exact else settings.max_iterations) + 1):
         t_it = time.perf_counter()
         new, J_x, points = step(coefs)
+        if not (np.isfinite(J_x) and np.all(np.isfinite(new))):
+            result.diverged = it  # keep the last finite fit; the answers use it
+            break
         record = _record(it, result.fitter, points, new, coefs if it > 1 else None, J_x, prev_J,
                          time.perf_counter() - t_it)
         result.history.append(record)
         prev_J = J_x
         done = result.linearization.exact or (it > 1 and record["grad_change"] <= settings.tol
                                               and record["value_change"] <= settings.tol * max(abs(J_x), 1e-12))
-        coefs = new if done else mixer(coefs, new)
+        coefs = new if done else coefs + settings.damping * (mixer(coefs, new) - coefs)
         if done:
             result.converged = True
             break
     result.coefs = coefs
-    if not result.converged:
+    if result.diverged:
+        warnings.warn(f"method='iterative' diverged: iteration {result.diverged} gave a non-finite value; the answers "
+                      "use the last finite fit.  Try Iterative(damping=0.3) or a larger iteration_lam "
+                      "(docs/iterative.md)", RuntimeWarning, stacklevel=3)
+    elif not result.converged:
         warnings.warn(f"method='iterative' did not converge in {settings.max_iterations} iterations (last change of "
                       f"the fitted gradient {result.history[-1]['grad_change']:.3g}, tol {settings.tol})",
                       RuntimeWarning, stacklevel=3)
