@@ -96,11 +96,11 @@ def cross_axes() -> dict:
     out = {}
     for x in [examples.START["cross-axes"], (0.5, -0.4), (0.0, 0.6)]:
         x = np.asarray(x)
-        s = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS))
-        out[str(x.tolist())] = dict(iterative=_sol(s), values=[hh["value"] for hh in s.history],
+        s = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS, replicas=4))
+        out[str(x.tolist())] = dict(iterative=_sol(s), values=[hh["value"] for hh in s.history], replicas=s.replicas,
                                     grid_J=float(h.value(x)), grid_u=np.asarray(h.controls(x)[0]).tolist(),
                                     fine_grid_J=float(fine.value(x)), fine_grid_u=np.asarray(fine.controls(x)[0]).tolist())
-    return dict(settings=f"Iterative(**{CROSS}), samples=50000; grids 65x65 (32 steps) and 129x129 (64 steps), "
+    return dict(settings=f"Iterative(**{CROSS}, replicas=4), samples=50000; grids 65x65 (32 steps) and 129x129 (64 steps), "
                          "tr-bdf2", states=out)
 
 
@@ -113,6 +113,23 @@ def cross_closed_loop() -> dict:
     return dict(x=x0.tolist(), grid_p_fail=grid_p, runs=r.runs, samples=2_000, p_fail=r.failure_probability,
                 ci95=list(r.ci), binomial_se=float(np.sqrt(grid_p * (1 - grid_p) / r.runs)),
                 converged=r.extra["iterative"]["converged"], seconds=time.perf_counter() - t)
+
+
+def replicas() -> dict:
+    """Standard errors from independent replicas of the whole iteration (they include the fit's noise)."""
+    out = {}
+    game, x0 = examples.strong_adversary(), np.asarray(examples.START["strong-adversary"])
+    for seed in (0, 1):
+        s = sp.solve(game, x0, samples=100_000, seed=seed, method=sp.Iterative(replicas=5))
+        out[f"strong-adversary seed={seed}"] = dict(_sol(s), reference=STRONG_J, z=(s.value - STRONG_J) / s.value_stderr,
+                                                    replicas=s.replicas)
+    game, x = examples.cross_axes(), np.asarray((0.5, -0.4))
+    fine = pde.solve_hji(game, [(-1, 1)] * 2, (129, 129), time_steps=64, scheme="tr-bdf2")
+    s = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS, replicas=4))
+    ref = float(fine.value(x))
+    out["cross-axes (0.5, -0.4)"] = dict(_sol(s), reference=ref, z=(s.value - ref) / s.value_stderr, replicas=s.replicas)
+    return dict(settings="strong: Iterative(replicas=5), samples=100000; cross-axes: Iterative(**CROSS, replicas=4), "
+                         "samples=50000, reference the 129x129 grid", cases=out)
 
 
 def cost() -> dict:
@@ -131,7 +148,7 @@ def cost() -> dict:
 
 
 CLAIMS = dict(assumption1=assumption1, strong=strong, closed_loop=closed_loop, cross_axes=cross_axes,
-              cross_closed_loop=cross_closed_loop, cost=cost)
+              cross_closed_loop=cross_closed_loop, replicas=replicas, cost=cost)
 
 
 def main() -> None:

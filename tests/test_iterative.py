@@ -81,6 +81,20 @@ def test_iterations_and_residuals_are_reported(strong):
     assert "iterations" in sol.iteration and not sol.iteration["exact"]
 
 
+def test_replicas_give_the_mean_and_its_spread():
+    """``Iterative(replicas=K)``: the answers are the replicas' mean, the standard error their spread
+    over √K, and the replicas are independent (different paths: different values)."""
+    game, x0 = examples.strong_adversary(), [0.25]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sol = sp.solve(game, x0, samples=4_000, seed=2, method=sp.Iterative(paths=4_000, max_iterations=3, replicas=3))
+    J = np.array([r["J"] for r in sol.replicas])
+    assert len(J) == 3 and len(set(J.tolist())) == 3
+    assert sol.value == pytest.approx(J.mean(), rel=1e-12)
+    assert sol.value_stderr == pytest.approx(J.std(ddof=1) / np.sqrt(3), rel=1e-12)
+    assert sol.samples == 3 * 4_000
+
+
 def _closed_loop_check(strong, runs: int, samples: int) -> None:
     """The closed loop of ``simulate(method="iterative")`` against the grid's closed loop under its own
     saddle policy (Kolmogorov), within the runs' binomial error."""
@@ -110,11 +124,10 @@ CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5,
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="J at (0.5, -0.4) is 1.4 % below the grid, 6 standard errors: the fit's error is not in "
-                          "them (docs/iterative.md, Limitations)", strict=False)
 def test_cross_axes_against_the_grid():
-    """J and u* at three states against the grid HJI reference; the band is 3 standard errors plus the
-    grid's own error, estimated as the change from 65² to 129² nodes."""
+    """J and u* at three states against the grid HJI reference; the band is 3 standard errors (from four
+    replicas of the iteration, so that they include the fit's noise) plus the grid's own error, estimated
+    as the change from 65² to 129² nodes."""
     game = examples.cross_axes()
     h = pde.solve_hji(game, [(-1, 1)] * 2, (65, 65), time_steps=32, scheme="tr-bdf2")
     fine = pde.solve_hji(game, [(-1, 1)] * 2, (129, 129), time_steps=64, scheme="tr-bdf2")
@@ -122,7 +135,7 @@ def test_cross_axes_against_the_grid():
         x = np.asarray(x)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            sol = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS))
+            sol = sp.solve(game, x, samples=50_000, seed=0, method=sp.Iterative(**CROSS, replicas=4))
         J_grid, u_grid = float(fine.value(x)), fine.controls(x)[0]
         grid_err = abs(J_grid - float(h.value(x)))
         assert abs(sol.value - J_grid) <= 3 * sol.value_stderr + grid_err, (x, sol.value, J_grid)
@@ -183,6 +196,8 @@ def test_bad_arguments_raise():
         sp.Iterative(tol=0.0)
     with pytest.raises(ValueError, match="damping"):
         sp.Iterative(damping=0.0)
+    with pytest.raises(ValueError, match="replicas"):
+        sp.Iterative(replicas=0)
     with pytest.raises(ValueError, match="lam"):
         sp.solve(game, x0, samples=100, method=sp.Iterative(lam=-1.0))
 

@@ -70,6 +70,10 @@ class Iterative:
     iteration_lam: λ of the iterations' path integrals (``None``: ``lam_factor × lam``): a larger λ
         makes ``D`` smaller (Picard contracts faster) and the weights tamer (see docs/iterative.md).
     ridge: the fits' roughness penalty, relative to the mean diagonal of their normal matrices.
+    damping: the share of each mixed update taken (1: none; 0.5 settles the cross-axes game).
+    replicas: independent iterations ``solve`` runs, each with its own paths and final path integral: the
+        answers are their mean, and the standard errors come from their spread, so that they include
+        the fit's own noise (not a bias all replicas share).  ``simulate`` runs one.
     """
 
     scheme: str = "newton"
@@ -86,11 +90,12 @@ class Iterative:
     picard_tail: float | None = None
     ridge: float = 1e-6
     damping: float = 1.0
+    replicas: int = 1
 
     def __post_init__(self):
         if self.scheme not in ("newton", "picard"):
             raise ValueError(f"scheme must be 'newton' or 'picard', got {self.scheme!r}")
-        for name in ("levels", "paths", "max_iterations"):
+        for name in ("levels", "paths", "max_iterations", "replicas"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be a positive int, got {getattr(self, name)!r}")
         if int(self.levels) < 2:
@@ -115,7 +120,8 @@ class Iterative:
         return dict(scheme=self.scheme, degree=self.degree, levels=self.levels, grading=self.grading,
                     paths=self.paths, max_iterations=self.max_iterations, tol=self.tol, anderson=self.anderson,
                     lam=self.lam, iteration_lam=self.iteration_lam, lam_factor=self.lam_factor,
-                    picard_tail=self.picard_tail, ridge=self.ridge, damping=self.damping)
+                    picard_tail=self.picard_tail, ridge=self.ridge, damping=self.damping,
+                    replicas=self.replicas)
 
 
 class AugmentedEstimator:
@@ -301,12 +307,14 @@ def _tail_steps(game: Game, lin: Linearization, k0: int, settings: Iterative) ->
 class _Map:
     """One iteration as a map of the coefficients: simulate with the table of ``coefs``, regress."""
 
-    def __init__(self, game: Game, x: np.ndarray, k0: int, opts: EngineOptions, result: IterationResult, seed: int):
+    def __init__(self, game: Game, x: np.ndarray, k0: int, opts: EngineOptions, result: IterationResult, seed: int,
+                 replica: int = 0):
         self.game, self.result, self.x, self.k0 = game, result, x, int(k0)
         self.dtype = np.dtype(dtype_of(opts.dtype))
         bridge = opts.bridge and not result.structure.bridge_is_trivial()
         self.simulate = regression_paths(result.structure, int(result.settings.paths), self.dtype, bridge)
-        self.key = jax.random.PRNGKey(int(sprandom.seed_key(seed, sprandom.Stream.ITERATIVE_DESIGN)))
+        words = (replica,) if replica else ()  # (replica 0: the numbers of a single iteration)
+        self.key = jax.random.PRNGKey(int(sprandom.seed_key(seed, sprandom.Stream.ITERATIVE_DESIGN, *words)))
         levels = result.fitter.knots[:-1]
         self.level_of_step = np.full(game.steps, -1, np.int32)
         self.level_of_step[levels] = np.arange(len(levels))
@@ -350,11 +358,12 @@ class _Map:
         return new, J_x, points
 
 
-def iterate(game: Game, x: np.ndarray, k0: int, opts: EngineOptions, settings: Iterative, seed: int) -> IterationResult:
-    """The iteration from ``(x, t0 + k0 Δ)`` (see the module notes)."""
+def iterate(game: Game, x: np.ndarray, k0: int, opts: EngineOptions, settings: Iterative, seed: int,
+            replica: int = 0) -> IterationResult:
+    """The iteration from ``(x, t0 + k0 Δ)`` (see the module notes), on replica ``replica``'s paths."""
     t_start, traces = time.perf_counter(), regression_traces()
     result = _setup(game, settings, k0)
-    step = _Map(game, x, k0, opts, result, seed)
+    step = _Map(game, x, k0, opts, result, seed, replica)
     X, alive, _, _ = step.paths()  # the uncontrolled paths fix the box of the fit (kept: one map)
     result.fitter.c, result.fitter.s = box_of(X[1:], alive[1:])
     for a in range(1, len(result.fitter.knots)):  # the trusted ranges of the levels (T: the last level's)

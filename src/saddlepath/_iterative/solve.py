@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._engine import random as sprandom
 from .._engine.options import EngineOptions
 from .._estimate.solution import Solution, solution_from
 from ..game import Game
@@ -28,6 +29,9 @@ class IterativeSolution(Solution):
     #: per iteration: J at the state, its change, the gradient's change, seconds
     history: list[dict] = field(default_factory=list)
     iteration: dict | None = None  #: λ and its rule, D, settings, compilations, seconds
+    #: with ``Iterative(replicas=K > 1)``: per replica its ``J``, ``u``, ``v``, ``P*_fail``, iterations and
+    #: convergence; the answers are their means, the standard errors their spread over ``√K``
+    replicas: list[dict] = field(default_factory=list)
 
 
 def as_iterative(method) -> Iterative | None:
@@ -46,8 +50,34 @@ def solve_iterative(game: Game, x: np.ndarray, k0: int, samples: int, opts: Engi
                     settings: Iterative, tau: float = 0.0) -> IterativeSolution:
     """The iteration from ``(x, t0 + k0 Δ)`` and the final path integral of ``samples`` paths at
     ``(x, t0 + k0 Δ + tau)`` (checked inputs; ``key`` the solve's noise key)."""
-    result = iterate(game, x, k0, opts, settings, seed)
-    return final_solution(game, x, k0, samples, opts, key, result, tau)
+    if settings.replicas == 1:
+        return final_solution(game, x, k0, samples, opts, key, iterate(game, x, k0, opts, settings, seed), tau)
+    sols = [final_solution(game, x, k0, samples, opts, key if r == 0 else sprandom.seed_key(seed, sprandom.Stream.SOLVE, r),
+                           iterate(game, x, k0, opts, settings, seed, replica=r), tau)
+            for r in range(int(settings.replicas))]
+    return _replica_mean(sols)
+
+
+def _replica_mean(sols: list[IterativeSolution]) -> IterativeSolution:
+    """The mean of independent replicas' answers, with standard errors from their spread (the first
+    replica's record otherwise)."""
+    K, first = len(sols), sols[0]
+    mean = lambda name: np.mean([np.asarray(getattr(s, name), float) for s in sols], axis=0)  # noqa: E731
+    se = lambda name: np.std([np.asarray(getattr(s, name), float) for s in sols], axis=0, ddof=1) / np.sqrt(K)  # noqa: E731
+    value = float(mean("value"))
+    out = dataclasses.replace(
+        first, value=value, value_stderr=float(se("value")), log_xi=-value / first.lam, xi=float(np.exp(-value / first.lam)),
+        u=mean("u"), u_stderr=se("u"), v=mean("v"), v_stderr=se("v"),
+        failure_probability=float(mean("failure_probability")),
+        failure_probability_stderr=float(se("failure_probability")),
+        xi_stderr=float(np.exp(-value / first.lam) * se("value") / first.lam),
+        samples=sum(s.samples for s in sols), seconds=sum(s.seconds for s in sols),
+        converged=all(s.converged for s in sols),
+        warnings=sorted({w for s in sols for w in s.warnings}),
+        replicas=[dict(J=s.value, J_se=s.value_stderr, u=np.asarray(s.u).tolist(), v=np.asarray(s.v).tolist(),
+                       failure_probability=s.failure_probability, iterations=s.iterations, converged=s.converged)
+                  for s in sols])
+    return out
 
 
 def final_solution(game: Game, x: np.ndarray, k0: int, samples: int, opts: EngineOptions, key,
