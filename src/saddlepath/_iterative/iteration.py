@@ -55,7 +55,8 @@ class Iterative:
     scheme: the iterations' form (:mod:`saddlepath._iterative.augmentation`): ``"newton"`` (default:
         the residual linearised at the previous iterate, which shifts the paths' drift by ``−Dq``; its
         error is quadratic in the fit's, but its drift crosses the boundary layer at ``T`` in few
-        Euler steps, so the Picard form is used on the last ``picard_tail`` of the horizon) or
+        Euler steps, so the tail form, Picard along ``D``'s negative part, is used on the last
+        ``picard_tail`` of the horizon) or
         ``"picard"`` (the residual added to the state cost of the uncontrolled paths).  The answers
         (``solve``'s estimate, the closed loop's decisions) are the iterations' form at the converged
         fit (:attr:`IterationResult.answer_form`), or the exact path integral where ``D = 0``.
@@ -212,7 +213,7 @@ class IterationResult:
     converged: bool = False
     seconds: float = 0.0
     compilations: int = 0  #: regression-simulator compilations the iteration caused (0 or 1)
-    tail_steps: int = 0  #: the last steps where Newton iterations use the Picard form
+    tail_steps: int = 0  #: the last steps where Newton iterations use the tail form
     diverged: int = 0  #: the iteration that gave a non-finite value (0: none)
 
     @property
@@ -231,7 +232,7 @@ class IterationResult:
         """The ``(steps, width)`` table of the last fit in ``form``: ``"picard"`` (the answers', at
         ``lam``), ``"newton"`` (at ``iteration_lam``; its weighted paths follow the saddle point) or
         ``"iteration"`` (the iterations', at ``iteration_lam``, in the scheme's form; Newton's with the
-        Picard form on the last ``picard_tail`` of the horizon)."""
+        tail form on the last ``picard_tail`` of the horizon)."""
         newton = form == "newton" or (form == "iteration" and self.settings.scheme == "newton")
         table = self.fitter.table(self.coefs, self._lin(form), "newton" if newton else "picard")
         if form == "iteration" and newton and self.tail_steps:
@@ -287,11 +288,11 @@ def _iteration_lam(lin: Linearization, settings: Iterative) -> float:
 
 
 def _tail_steps(game: Game, lin: Linearization, k0: int, settings: Iterative) -> int:
-    """The Picard tail of Newton iterations, in steps: ``picard_tail`` of the horizon, or (``None``) the
+    """The tail of Newton iterations, in steps: ``picard_tail`` of the horizon, or (``None``) the
     time before ``T`` when the layer at the boundary, ``σ_b √(T − t)`` wide (``σ_b²`` the noise's smallest
     variance along the safe set's coordinates), is narrower than 2 steps of Newton's drift across it,
-    ``|D| η Δ/σ_b`` per ``√(T − t)`` (the drift ``−Dq`` with ``|q| ≈ η / (σ_b √(T − t))`` there): ``T − t <
-    4 ‖D‖ η Δ / σ_b²``, at most half the horizon."""
+    ``|D₋| η Δ/σ_b`` per ``√(T − t)`` (the drift ``−D₋q`` towards the exit with ``|q| ≈ η / (σ_b √(T − t))``
+    there): ``T − t < 4 ‖D₋‖ η Δ / σ_b²``, at most half the horizon."""
     left = game.steps - k0
     if settings.picard_tail is not None:
         return int(round(float(settings.picard_tail) * left))
