@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import platform
 from pathlib import Path
 
@@ -24,3 +25,12 @@ def rss_mb() -> tuple[float, float]:
         key, _, value = line.partition(":")
         fields[key] = value
     return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
+
+
+def report(data: dict, out: Path | None, name: str) -> None:
+    """Print ``data`` as JSON and, with ``out``, write it to ``out/name``."""
+    text = json.dumps(data, indent=1)
+    print(text)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text(text + "\n")

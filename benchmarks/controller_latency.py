@@ -19,11 +19,15 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import saddlepath as sp  # noqa: I001  (before jax)
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import report  # noqa: E402
 
 
 def cpu() -> str:
@@ -72,11 +76,7 @@ def main() -> None:
         loop(game, x0, 20, seed=99, **kw)  # compiles the estimators, the planner, the true system's steps
         res[name] = stats(loop(game, x0, a.decisions, seed=1, **kw))
         print(name, json.dumps(res[name]), flush=True)
-    text = json.dumps(res, indent=1)
-    print(text)
-    if a.out is not None:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "controller_latency.json").write_text(text + "\n")
+    report(res, a.out, "controller_latency.json")
 
 
 if __name__ == "__main__":

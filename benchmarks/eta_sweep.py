@@ -11,7 +11,6 @@ memory before the sweep (after one warm-up solve), after it, and its peak, with 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -23,7 +22,7 @@ import saddlepath as sp  # noqa: I001  (before jax: one host device per core)
 from saddlepath._estimate.estimator import trace_count
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import cpu_model, rss_mb  # noqa: E402
+from _common import cpu_model, report, rss_mb  # noqa: E402
 
 
 def main() -> None:
@@ -53,11 +52,7 @@ def main() -> None:
                median_seconds_per_eta=statistics.median(times), max_seconds_per_eta=max(times),
                rss_mb_before=round(rss0, 1), rss_mb_after=round(rss1, 1), rss_mb_peak=round(peak, 1),
                p_fail_first_last=[p_fail[0], p_fail[-1]], caches=sp.cache_info())
-    text = json.dumps(out, indent=1)
-    print(text)
-    if a.out is not None:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "eta_sweep.json").write_text(text + "\n")
+    report(out, a.out, "eta_sweep.json")
 
 
 if __name__ == "__main__":
