@@ -3,7 +3,7 @@
 With ``A = ΣΣᵀ`` and ``M = G_uR_u⁻¹G_uᵀ − G_vR_v⁻¹G_vᵀ`` written ``M = A/λ + D``, the HJI equation
 ``−∂_t J = V + fᵀ∇J − ½∇JᵀM∇J + ½tr(A∇²J)`` is Cole–Hopf linear but for ``−½∇JᵀD∇J``.  With
 ``q = ∇Ĵ`` a fitted gradient (:class:`~saddlepath._iterative.basis.LegendreBasis` coefficients, one row
-per step of a table that is a kernel input), the residual becomes one of two linear terms, chosen by
+per step of a table that is a kernel input), the residual becomes one of three linear terms, chosen by
 the row's cost and drift matrices ``(C, B)``: ``dV = ½ qᵀCq``, ``df = −Bq`` (inputs too: every form shares
 one compilation):
 
@@ -17,7 +17,7 @@ one compilation):
   it), so that the augmented cost ``½qᵀ(D₊ − D₋)q ≥ 0`` and no drift crosses the boundary layer at ``T``;
   where ``D ≤ 0`` it is the Picard form.
 
-Either way the equation is linear in ``ξ = exp(−J/λ)``, solved by the path integral over
+In every form the equation is linear in ``ξ = exp(−J/λ)``, solved by the path integral over
 ``dx = (f + df) dt + Σ dw``, and at ``q = ∇J`` its solution is the HJI solution.  The saddle point from the
 weighted first-step noise ``m``: ``A∇J = −λ Σ m/√h`` gives ``∇J`` on the noise's range, the fit gives the
 rest (directions where a control acts without noise): ``∇J = −λA⁺Σm/√h + (I − AA⁺) q`` and
@@ -34,10 +34,16 @@ import numpy as np
 from ..game import Augmentation
 from .basis import LegendreBasis
 
-__all__ = ["FORMS", "form_matrices", "ValueAugmentation"]
+__all__ = ["FORMS", "form_matrices", "sign_split", "ValueAugmentation"]
 
 #: the forms of the residual term (see the module notes)
 FORMS = ("picard", "newton", "tail")
+
+
+def sign_split(D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(D₊, D₋)``: the parts of the symmetric ``D`` with its positive and its negative eigenvalues."""
+    w, U = np.linalg.eigh(0.5 * (D + D.T))
+    return (U * np.maximum(w, 0)) @ U.T, (U * np.minimum(w, 0)) @ U.T
 
 
 def form_matrices(D: np.ndarray, form: str) -> tuple[np.ndarray, np.ndarray]:
@@ -47,8 +53,7 @@ def form_matrices(D: np.ndarray, form: str) -> tuple[np.ndarray, np.ndarray]:
     if form == "newton":
         return D, D
     if form == "tail":
-        w, U = np.linalg.eigh(0.5 * (D + D.T))
-        plus, minus = (U * np.maximum(w, 0)) @ U.T, (U * np.minimum(w, 0)) @ U.T
+        plus, minus = sign_split(D)
         return plus - minus, plus
     raise ValueError(f"form must be one of {FORMS}, got {form!r}")
 

@@ -35,7 +35,7 @@ from .._engine import random as sprandom
 from .._engine.options import EngineOptions, dtype_of
 from .._estimate.estimator import Estimator, trace_count
 from ..game import Game, GameParameters, GameStructure
-from .augmentation import ValueAugmentation, form_matrices
+from .augmentation import ValueAugmentation, form_matrices, sign_split
 from .basis import LegendreBasis
 from .design import Linearization, box_of, level_steps, linearization, regression_paths, regression_traces
 
@@ -300,7 +300,7 @@ def _tail_steps(game: Game, lin: Linearization, k0: int, settings: Iterative) ->
     var = np.linalg.eigvalsh(lin.A[np.ix_(coords, coords)]).min() if coords else 0.0
     if var <= 1e-12 * max(np.max(np.abs(lin.A)), 1e-300):
         return 0  # no noise across the boundary: no diffusive layer
-    push = max(-float(np.linalg.eigvalsh(0.5 * (lin.D + lin.D.T)).min()), 0.0)  # ‖D₋‖: the drift towards the exit
+    push = np.linalg.norm(sign_split(lin.D)[1], 2)  # ‖D₋‖: the drift towards the exit
     tau = 4.0 * push * float(game.eta) * game.dt / var
     return int(min(np.ceil(tau / game.dt), left // 2))
 
