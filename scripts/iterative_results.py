@@ -3,7 +3,8 @@
     python scripts/iterative_results.py [--only NAME ...]
 
 One JSON per claim: ``assumption1`` (iterative vs the exact path integral), ``strong`` (the strong
-adversary's J vs its closed form and the grid), ``closed_loop`` (P_fail of the iterative closed loop vs
+adversary's J vs its closed form and the grid), ``layers`` (the same without the boundary-layer
+features), ``closed_loop`` (P_fail of the iterative closed loop vs
 the grid's Kolmogorov P_fail under its own saddle policy), ``cross_axes`` (J, u* vs the grid at three
 states) and ``cost`` (iterations and seconds per iteration by state dimension).  Each records the CPU.
 """
@@ -70,6 +71,19 @@ def strong() -> dict:
     return dict(x=x0.tolist(), closed_form=STRONG_J, grid_be={str(k): v for k, v in grid.items()}, runs=runs)
 
 
+def layers() -> dict:
+    """The strong adversary without the boundary-layer features, and with the tail form of before the Heun
+    step, against the defaults (``strong``)."""
+    game, x0 = examples.strong_adversary(), np.asarray(examples.START["strong-adversary"])
+    runs = {}
+    for label, settings in [("layers=()", sp.Iterative(layers=())),
+                            ("layers=(), picard_tail=None", sp.Iterative(layers=(), picard_tail=None))]:
+        for seed in (0, 1, 2):
+            s = sp.solve(game, x0, samples=100_000, seed=seed, method=settings)
+            runs[f"{label} seed={seed}"] = dict(_sol(s), rel_error=s.value / STRONG_J - 1)
+    return dict(x=x0.tolist(), closed_form=STRONG_J, runs=runs)
+
+
 def closed_loop() -> dict:
     game, x0 = examples.strong_adversary(), np.asarray(examples.START["strong-adversary"])
     h = pde.solve_hji(game, [(-1, 1)], (161,), time_steps=80, scheme="tr-bdf2")
@@ -82,7 +96,7 @@ def closed_loop() -> dict:
 
 
 #: the settings under which the cross-axes iteration converges (docs/iterative.md, "Cross-axes")
-CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5, picard_tail=0.05)
+CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5, picard_tail=0.05, layers=())
 
 
 def _cross_grid(game):
@@ -147,7 +161,7 @@ def cost() -> dict:
     return dict(settings="Iterative(paths=20000, max_iterations=10), samples=10000", cases=out)
 
 
-CLAIMS = dict(assumption1=assumption1, strong=strong, closed_loop=closed_loop, cross_axes=cross_axes,
+CLAIMS = dict(assumption1=assumption1, strong=strong, layers=layers, closed_loop=closed_loop, cross_axes=cross_axes,
               cross_closed_loop=cross_closed_loop, replicas=replicas, cost=cost)
 
 

@@ -11,7 +11,7 @@ References are independent of the code under test:
 * the cross-axes game (2-D, agent and adversary on different axes) against :func:`saddlepath.pde.solve_hji`.
 
 Tolerances are the estimators' own standard errors, except the strong adversary's value, whose band
-is the iteration's measured bias (docs/iterative.md, "Results").
+is the issue's 1 % (docs/iterative.md, "Results").
 """
 
 from __future__ import annotations
@@ -63,19 +63,21 @@ def strong():
 
 
 def test_strong_adversary_value(strong):
-    """Within 3 % of the closed form: the measured error is −1.1 % to −1.7 % over seeds and path
-    counts (docs/iterative.md, Results); the issue asks for 1 %, which the method does not reach.
-    The grid reference's convergence to the closed form is tests/test_hji.py's."""
+    """Within 1 % of the closed form (the limit of the grid reference, whose convergence to it is
+    tests/test_hji.py's).  The band is the issue's, not a standard error: the Newton form's answer is
+    biased below (a lower bound, docs/iterative.md), by the measured 0.1–0.5 % here, and one path
+    integral's standard error is 0.5 %."""
     _, _, sol = strong
     assert sol.converged
-    assert abs(sol.value / STRONG_J - 1) < 0.03, sol.value
+    assert abs(sol.value / STRONG_J - 1) < 0.01, sol.value
 
 
 def test_iterations_and_residuals_are_reported(strong):
     _, _, sol = strong
     assert sol.iterations == len(sol.residuals) == len(sol.history) >= 2
     assert np.isnan(sol.residuals[0]) and all(np.isfinite(sol.residuals[1:]))
-    assert sol.residuals[-1] <= sol.iteration["settings"]["tol"]
+    assert sol.residuals[-1] <= sol.iteration["settings"]["grad_tol"]
+    assert sol.history[-1]["value_change"] <= sol.iteration["settings"]["tol"] * sol.history[-1]["value"]
     assert {"iteration", "value", "value_change", "grad_change", "seconds"} <= set(sol.history[0])
     assert sol.iteration["lam_rule"] and sol.iteration["iteration_lam"] >= sol.iteration["lam"]
     assert "iterations" in sol.iteration and not sol.iteration["exact"]
@@ -120,7 +122,7 @@ def test_strong_adversary_closed_loop_failure_probability_many_runs(strong):
 
 # --------------------------------------------------------------------------- (c) the cross-axes game
 #: the settings the cross-axes iteration converges under (scripts/iterative_results.py, docs/iterative.md)
-CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5, picard_tail=0.05)
+CROSS = dict(paths=30_000, max_iterations=20, tol=0.05, anderson=2, damping=0.5, picard_tail=0.05, layers=())
 
 
 @pytest.mark.slow

@@ -306,6 +306,14 @@ class _PathKernel:
         dV, df = self.augment(x, t, row.astype(self.dtype))
         return dV.astype(self.dtype), None if df is None else df.astype(self.dtype)
 
+    def heun_correction(self, x_next, drift, t, step, inp: RolloutInputs, h):
+        """The stochastic Heun step for the augmentation's drift: its mean over the step's two ends (at the
+        Euler end point ``x_next``, from the next step's row) replaces its value at the start.  Euler's
+        first-order error is large where that drift is steep in space and time (a fitted value's
+        gradient at an exit boundary near ``T``); the game's own drift stays Euler's."""
+        _, end = self.augment_terms(x_next, t + h, step + 1, inp)
+        return (x_next + 0.5 * (end - drift) * h).astype(self.dtype)
+
     def margin(self, x):
         """Margin (and gradient with the bridge) in the engine's dtype: JAX's x64 mode would
         otherwise promote a float32 state against a set's float constants."""
@@ -421,6 +429,8 @@ class _PathKernel:
                                                                           dtype)))
         extra_cost, extra_drift = self.augment_terms(x, t, step, inp) if self.augment is not None else (None, None)
         x_next, sigma_paths = self.euler_maruyama(x, t, eps, inp, h, sqrt_h, extra_drift)
+        if extra_drift is not None:
+            x_next = self.heun_correction(x_next, extra_drift, t, step, inp, h)
         log_lr = state.log_lr
         if self.proposal:
             x_next, log_lr = self.girsanov(x_next, state, eps, live, sigma_paths, inp, h, sqrt_h)

@@ -28,11 +28,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..game import Augmentation
-from .basis import LegendreBasis
+from ..sets import SafeSet
+from .basis import SQRT_2_PI, LegendreBasis
 
 __all__ = ["FORMS", "form_matrices", "sign_split", "ValueAugmentation"]
 
@@ -68,17 +70,20 @@ class ValueAugmentation(Augmentation):
     trusted (2n; outside it the gradient is the one at the range's nearest point, bounded where a
     polynomial's would grow); the form's cost and drift matrices ``C``, ``B`` (n·n each,
     :func:`form_matrices`); ``W_u = λR_u⁻¹G_uᵀA⁺Σ`` (m·k), ``W_v = −λR_v⁻¹G_vᵀA⁺Σ`` (l·k),
-    ``N_u = −R_u⁻¹G_uᵀ(I − AA⁺)`` (m·n), ``N_v = R_v⁻¹G_vᵀ(I − AA⁺)`` (l·n); then the step's
-    coefficients ``c`` (basis size)."""
+    ``N_u = −R_u⁻¹G_uᵀ(I − AA⁺)`` (m·n), ``N_v = R_v⁻¹G_vᵀ(I − AA⁺)`` (l·n); the layer features' widths
+    ``c_k σ_b`` (``layers``), ``T`` and the floor ``τ₀`` of ``T − t`` (:mod:`~saddlepath._iterative.basis`);
+    then the step's coefficients (the polynomials', then the layer features')."""
 
     n: int
     m: int
     l: int  # noqa: E741 - the paper's name
     k: int
     basis: LegendreBasis
+    layers: int = 0  #: boundary-layer features (``safe_set``'s signed distance; 0: none)
+    safe_set: SafeSet | None = None
 
     def key(self) -> tuple:
-        return ("value-augmentation", self.n, self.m, self.l, self.k, self.basis.degree)
+        return ("value-augmentation", self.n, self.m, self.l, self.k, self.basis.degree, self.layers)
 
     def __hash__(self) -> int:
         return hash(self.key())
@@ -88,14 +93,14 @@ class ValueAugmentation(Augmentation):
 
     @property
     def size(self) -> int:
-        """Coefficients of one fit."""
-        return self.basis.size
+        """Coefficients of one fit: the polynomials', then the layer features'."""
+        return self.basis.size + self.layers
 
     @property
     def _sizes(self) -> list[tuple[str, int]]:
         n, m, l, k = self.n, self.m, self.l, self.k
         return [("c", n), ("s", n), ("lo", n), ("hi", n), ("C", n * n), ("B", n * n), ("W_u", m * k), ("W_v", l * k),
-                ("N_u", m * n), ("N_v", l * n), ("coef", self.size)]
+                ("N_u", m * n), ("N_v", l * n), ("widths", self.layers), ("T", 1), ("tau0", 1), ("coef", self.size)]
 
     @property
     def width(self) -> int:
@@ -115,22 +120,33 @@ class ValueAugmentation(Augmentation):
         out = np.zeros((rows, self.width))
         for name, sl in self.offsets().items():
             size = sl.stop - sl.start
+            if not size:
+                continue
             value = per_step[name] if name in per_step else np.asarray(constants[name], float).reshape(1, -1)
             out[:, sl] = np.broadcast_to(np.asarray(value, float).reshape(-1, size), (rows, size))
         return out
 
     # ------------------------------------------------------------------ one state, in the kernels
-    def gradient(self, x, row) -> list:
-        """``q = ∇Ĵ`` at one state ``x (n,)`` from a row: a list of ``n`` scalars."""
+    def gradient(self, x, t, row) -> list:
+        """``q = ∇Ĵ`` at one state ``x (n,)`` and time ``t`` from a row: a list of ``n`` scalars."""
         o = self.offsets()
         c, s, coef, lo, hi = row[o["c"]], row[o["s"]], row[o["coef"]], row[o["lo"]], row[o["hi"]]
         zs = [jnp.clip((x[i] - c[i]) * s[i], lo[i], hi[i]) for i in range(self.n)]
         gz = self.basis.gradient(zs, coef)
-        return [gz[i] * s[i] for i in range(self.n)]
+        q = [gz[i] * s[i] for i in range(self.n)]
+        if not self.layers:
+            return q
+        # Σ_k a_k g′(d/w_k) ∇d / w_k, w_k = c_k σ_b √(T − t + τ₀): the layer features' gradient
+        d, grad_d = jax.value_and_grad(self.safe_set.signed_distance)(x)
+        root = jnp.sqrt(jnp.maximum(row[o["T"]][0] - t, 0.0) + row[o["tau0"]][0])
+        widths, size = row[o["widths"]], self.basis.size
+        slope = sum(coef[size + j] * (-SQRT_2_PI) * jnp.exp(-0.5 * (d / (widths[j] * root)) ** 2) / (widths[j] * root)
+                    for j in range(self.layers))
+        return [q[i] + slope * grad_d[i] for i in range(self.n)]
 
     def terms(self, x, t, row):
         n = self.n
-        q = self.gradient(x, row)
+        q = self.gradient(x, t, row)
         o = self.offsets()
         C, B = row[o["C"]], row[o["B"]]
         mat = lambda W, i: sum((W[i * n + j] * q[j] for j in range(1, n)), W[i * n] * q[0])  # noqa: E731
@@ -140,7 +156,7 @@ class ValueAugmentation(Augmentation):
 
     def controls(self, x, t, row, p, sqrt_h):
         o = self.offsets()
-        q = jnp.stack(self.gradient(x, row))
+        q = jnp.stack(self.gradient(x, t, row))
         W_u, W_v = row[o["W_u"]].reshape(self.m, self.k), row[o["W_v"]].reshape(self.l, self.k)
         N_u, N_v = row[o["N_u"]].reshape(self.m, self.n), row[o["N_v"]].reshape(self.l, self.n)
         scale = 1.0 / sqrt_h

@@ -5,6 +5,11 @@ evaluates the features for a single state in the compiled kernels (scalars, row 
 states on the host (NumPy columns), so the kernels' gradient is the fitted one.  Outside the box the
 gradient is the one at the nearest point of the box (``z`` clipped): bounded, where a polynomial's
 would grow without bound.
+
+Near ``T`` the value has a boundary layer at an exit boundary, ``σ√(T − t)`` wide, that no polynomial of
+these degrees resolves; the fit adds **layer features** there, ``g(d(x)/(c_k σ_b √(T − t + τ₀)))`` with
+``d`` the safe set's signed distance, ``σ_b`` the noise's width across the boundary and a few scales
+``c_k`` (:func:`layer_profile`, ``g(z) = erfc(z/√2)``: the heat kernel's exit probability at a flat wall).
 """
 
 from __future__ import annotations
@@ -14,8 +19,9 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy.special import erfc
 
-__all__ = ["LegendreBasis"]
+__all__ = ["LegendreBasis", "SQRT_2_PI", "layer_profile", "layer_slope"]
 
 
 def _legendre(z, degree: int):
@@ -123,3 +129,17 @@ class LegendreBasis:
                 out[:, j, i] = v
         return out
 
+
+#: ``√(2/π)``: the layer profile's slope at the wall, ``|g′(0)|``
+SQRT_2_PI = float(np.sqrt(2.0 / np.pi))
+
+
+def layer_profile(z: np.ndarray) -> np.ndarray:
+    """The boundary layer's profile ``g(z) = erfc(z/√2)`` (host): the probability that a Brownian motion
+    started ``z`` of its standard deviations inside a flat wall crosses it."""
+    return erfc(np.asarray(z, float) / np.sqrt(2.0))
+
+
+def layer_slope(z: np.ndarray) -> np.ndarray:
+    """``g′(z) = −√(2/π) e^{−z²/2}`` (host; the kernels write it with ``jax.numpy``)."""
+    return -SQRT_2_PI * np.exp(-0.5 * np.asarray(z, float) ** 2)

@@ -120,8 +120,9 @@ def regression_paths(structure: GameStructure, count: int, dtype, bridge: bool) 
     (X (L, count, n), alive (L, count), cost_before (L, count), cost (count))``: each path's state,
     whether it is still inside, and its cost so far, at the steps ``j`` with ``level_of_step[j] = a ≥ 0``
     (``L = max + 1`` levels), and its whole cost ``S`` (the exit cost ``η`` or ``ψ`` at ``T`` included).
-    Euler–Maruyama steps of ``dx = (f + df) dt + Σ dw`` from ``k0`` with the running cost ``V + dV`` (the
-    table's augmentation) and the engine's exit rule (the Brownian-bridge test with ``bridge``)."""
+    Euler–Maruyama steps of ``dx = (f + df) dt + Σ dw`` (stochastic Heun for ``df``) from ``k0`` with the
+    running cost ``V + dV`` (the table's augmentation) and the engine's exit rule (the Brownian-bridge test
+    with ``bridge``)."""
     key = (structure, int(count), str(np.dtype(dtype)), bool(bridge))
     return _SIMULATORS.get(key, lambda: _build_regression(structure, int(count), dtype, bool(bridge)))
 
@@ -161,6 +162,9 @@ def _build_regression(structure: GameStructure, count: int, dtype, bridge: bool)
             kj = jax.random.fold_in(key, j)
             eps = jax.random.normal(kj, (count, structure.k), dtype)
             nxt = x + (drift(x, t) + df) * dt + eps @ sigma.T * sqrt_dt
+            # the stochastic Heun step for the augmentation's drift (as the engine's _PathKernel.heun_correction)
+            _, df_end = terms(nxt, t + dt, table[jnp.minimum(j + 1, N - 1)].astype(dtype))
+            nxt = nxt + 0.5 * (df_end - df) * dt
             move = alive & (j >= k0)
             cost = cost + jnp.where(move, (V(x, t) + dV) * dt, 0.0)
             d1, g1 = distance(nxt)

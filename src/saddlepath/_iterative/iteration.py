@@ -16,7 +16,7 @@ large; Anderson's extrapolation over the last few iterates removes most of that)
 The residual of iteration ``k`` is the relative change of the fitted gradient over the states the
 paths visit, ``‖q_k − q_{k−1}‖ / ‖q_k‖`` (sums over the alive paths' states at every level), with the
 change of ``J`` at the start state (the paths' own estimate there); the iteration stops when both
-are within ``tol`` (relative), or after ``max_iterations``.
+are within ``grad_tol`` and ``tol`` (relative), or after ``max_iterations``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from .._engine.options import EngineOptions, dtype_of
 from .._estimate.estimator import Estimator, trace_count
 from ..game import Game, GameParameters, GameStructure
 from .augmentation import ValueAugmentation, form_matrices, sign_split
-from .basis import LegendreBasis
+from .basis import LegendreBasis, layer_profile, layer_slope
 from .design import Linearization, box_of, level_steps, linearization, regression_paths, regression_traces
 
 __all__ = ["Iterative", "IterationResult", "AugmentedEstimator", "iterate", "augmented_estimator"]
@@ -53,10 +53,8 @@ class Iterative:
     """Settings of ``method="iterative"`` (docs/iterative.md).
 
     scheme: the iterations' form (:mod:`saddlepath._iterative.augmentation`): ``"newton"`` (default:
-        the residual linearised at the previous iterate, which shifts the paths' drift by ``−Dq``; its
-        error is quadratic in the fit's, but its drift crosses the boundary layer at ``T`` in few
-        Euler steps, so the tail form, Picard along ``D``'s negative part, is used on the last
-        ``picard_tail`` of the horizon) or
+        the residual linearised at the previous iterate, which shifts the paths' drift by ``−Dq``,
+        integrated by the stochastic Heun step; its error is quadratic in the fit's) or
         ``"picard"`` (the residual added to the state cost of the uncontrolled paths).  The answers
         (``solve``'s estimate, the closed loop's decisions) are the iterations' form at the converged
         fit (:attr:`IterationResult.answer_form`), or the exact path integral where ``D = 0``.
@@ -64,14 +62,21 @@ class Iterative:
         :data:`DEFAULT_DEGREE`).
     levels: time levels the value is fitted at (graded towards ``T`` by ``grading``).
     paths: sample paths per iteration (every path gives a sample at every level it reaches).
-    max_iterations, tol: the stopping rule (relative change of the fitted gradient and of ``J`` at the
-        start state).
+    max_iterations, tol, grad_tol: the stopping rule (relative change of ``J`` at the start state within
+        ``tol`` and of the fitted gradient within ``grad_tol``: the regressions' noise in the boundary
+        layer near ``T`` leaves the gradient's change at 2–5 % per iteration where ``J`` changes by 0.1 %).
     anderson: iterates Anderson mixing extrapolates over (0: plain fixed-point iteration).
     lam: λ of the answers' path integrals (``None``: the rule of :mod:`saddlepath._iterative.design`).
     iteration_lam: λ of the iterations' path integrals (``None``: ``lam_factor × lam``): a larger λ
         makes ``D`` smaller (Picard contracts faster) and the weights tamer (see docs/iterative.md).
     ridge: the fits' roughness penalty, relative to the mean diagonal of their normal matrices.
     damping: the share of each mixed update taken (1: none; 0.5 settles the cross-axes game).
+    picard_tail: the last share of the horizon where Newton iterations take the tail form (Picard along
+        ``D``'s negative part; default 0: none; ``None``: the time when the boundary layer is narrower
+        than two Euler steps of Newton's drift, the rule before the Heun step).
+    layers: scales ``c_k`` of the boundary-layer features ``erfc(d(x)/(√2 c_k σ_b √(T − t)))`` added to the
+        fit (:mod:`saddlepath._iterative.basis`; ``()``: none), used at the levels where ``σ_b √(T − t)``
+        is at most ``layer_reach`` of the fit box's smallest half width across the boundary.
     replicas: independent iterations ``solve`` runs, each with its own paths and final path integral: the
         answers are their mean, and the standard errors come from their spread, so that they include
         the fit's own noise (not a bias all replicas share).  ``simulate`` runs one.
@@ -84,13 +89,16 @@ class Iterative:
     paths: int = 50_000
     max_iterations: int = 20
     tol: float = 0.01
+    grad_tol: float = 0.05
     anderson: int = 4
     lam: float | None = None
     iteration_lam: float | None = None
     lam_factor: float = 4.0
-    picard_tail: float | None = None
+    picard_tail: float | None = 0.0
     ridge: float = 1e-6
     damping: float = 1.0
+    layers: tuple[float, ...] = (0.7, 1.0, 1.5, 2.2)
+    layer_reach: float = 0.3
     replicas: int = 1
 
     def __post_init__(self):
@@ -111,18 +119,25 @@ class Iterative:
             raise ValueError(f"picard_tail must be None or in [0, 1], got {self.picard_tail}")
         if not 0 < float(self.damping) <= 1:
             raise ValueError(f"damping must be in (0, 1], got {self.damping}")
-        if not 0 < float(self.tol) < 1:
-            raise ValueError(f"tol must be in (0, 1), got {self.tol}")
+        object.__setattr__(self, "layers", tuple(float(c) for c in self.layers))
+        if not all(np.isfinite(c) and c > 0 for c in self.layers):
+            raise ValueError(f"layers must be positive scales, got {self.layers}")
+        if not (np.isfinite(float(self.layer_reach)) and float(self.layer_reach) > 0):
+            raise ValueError(f"layer_reach must be a positive number, got {self.layer_reach}")
+        for name in ("tol", "grad_tol"):
+            if not 0 < float(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be in (0, 1), got {getattr(self, name)}")
 
     def degree_for(self, n: int) -> int:
         return int(self.degree) if self.degree is not None else DEFAULT_DEGREE.get(n, 2)
 
     def describe(self) -> dict:
         return dict(scheme=self.scheme, degree=self.degree, levels=self.levels, grading=self.grading,
-                    paths=self.paths, max_iterations=self.max_iterations, tol=self.tol, anderson=self.anderson,
+                    paths=self.paths, max_iterations=self.max_iterations, tol=self.tol,
+                    grad_tol=self.grad_tol, anderson=self.anderson,
                     lam=self.lam, iteration_lam=self.iteration_lam, lam_factor=self.lam_factor,
                     picard_tail=self.picard_tail, ridge=self.ridge, damping=self.damping,
-                    replicas=self.replicas)
+                    layers=list(self.layers), layer_reach=self.layer_reach, replicas=self.replicas)
 
 
 class AugmentedEstimator:
@@ -149,14 +164,43 @@ def augmented_estimator(structure: GameStructure, runs: int, samples: int, opts:
 class _Fitter:
     """The per-level least-squares fits of the value, and the per-step tables built from them."""
 
-    def __init__(self, aug: ValueAugmentation, levels: np.ndarray, game: Game, ridge: float):
+    def __init__(self, aug: ValueAugmentation, levels: np.ndarray, game: Game, ridge: float,
+                 scales: tuple[float, ...] = (), sigma_b: float = 0.0):
         self.aug, self.basis, n = aug, aug.basis, game.n
         self.c, self.s = np.zeros(n), np.ones(n)
         self.steps, self.ridge = game.steps, float(ridge)
         self.knots = np.concatenate([levels, [game.steps]])
         #: per knot, the range of z where the fit is trusted (the bulk of that level's states)
         self.lo, self.hi = -np.ones((len(self.knots), n)), np.ones((len(self.knots), n))
-        self.penalty = self.basis.penalty()
+        self.penalty = np.diag(np.concatenate([np.diag(self.basis.penalty()), np.ones(aug.layers)]))
+        # the layer features: widths c_k σ_b, the time left at each knot (floored at half a step), and
+        # the knots where they are used (set by :meth:`use_layers` once the box is known)
+        self.sigma_b, self.widths = float(sigma_b), float(sigma_b) * np.asarray(scales, float)
+        self.T, self.tau0 = float(game.T), 0.5 * float(game.dt)
+        self.left = np.maximum(float(game.T) - (float(game.t0) + self.knots * float(game.dt)), 0.0)
+        self.layer_on = np.zeros(len(self.knots), bool)
+        self.distance = (jax.jit(jax.vmap(jax.value_and_grad(aug.safe_set.signed_distance))) if aug.layers
+                         else None)
+
+    def use_layers(self, reach: float, coords) -> None:
+        """Use the layer features at the knots where the noise's width ``σ_b √(T − t)`` is at most ``reach``
+        of the box's smallest half width along the safe set's coordinates ``coords``."""
+        if self.aug.layers and len(coords):
+            half = float(np.min(1.0 / self.s[list(coords)]))
+            self.layer_on = self.sigma_b * np.sqrt(self.left) <= reach * half
+
+    def _layers(self, P: np.ndarray, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """The layer features ``(P, layers)`` at the states ``P`` and knot ``a``'s time, and their gradients
+        ``(P, layers, n)``; zero at knots that do not use them."""
+        L = self.aug.layers
+        if not (L and self.layer_on[a] and P.shape[0]):
+            return np.zeros((P.shape[0], L)), np.zeros((P.shape[0], L, P.shape[1]))
+        rows = 1 << max(int(P.shape[0] - 1).bit_length(), 8)  # padded: a few compilations, not one per count
+        padded = np.concatenate([P, np.repeat(P[:1], rows - P.shape[0], axis=0)])
+        d, grad = (np.asarray(v, float)[:P.shape[0]] for v in self.distance(jnp.asarray(padded)))
+        w = self.widths[None, :] * np.sqrt(self.left[a] + self.tau0)
+        z = d[:, None] / w
+        return layer_profile(z), (layer_slope(z) / w)[:, :, None] * grad[:, None, :]
 
     def z(self, P: np.ndarray, a: int | None = None) -> np.ndarray:
         """``z`` of the states ``P``, clipped to the box (or to knot ``a``'s trusted range)."""
@@ -169,9 +213,9 @@ class _Fitter:
             z = self.z(P)
             self.lo[a], self.hi[a] = np.quantile(z, share, axis=0), np.quantile(z, 1 - share, axis=0)
 
-    def features(self, P: np.ndarray) -> np.ndarray:
-        """The fit's features at the states ``P`` (in the box)."""
-        return self.basis.values_matrix(self.z(P))
+    def features(self, P: np.ndarray, a: int) -> np.ndarray:
+        """The fit's features at the states ``P`` (in the box) at knot ``a``: polynomials, then layers."""
+        return np.hstack([self.basis.values_matrix(self.z(P)), self._layers(P, a)[0]])
 
     def fit(self, F: np.ndarray, values: np.ndarray) -> np.ndarray:
         """Penalised least-squares coefficients of ``values`` on the feature rows ``F``."""
@@ -184,7 +228,11 @@ class _Fitter:
 
     def gradient(self, P: np.ndarray, coef: np.ndarray, a: int) -> np.ndarray:
         """``∇Ĵ`` of knot ``a``'s fit at the states ``P`` (``(P, n)``), as the kernels evaluate it."""
-        return self.basis.gradient_values(self.z(P, a), coef) * self.s
+        size = self.basis.size
+        out = self.basis.gradient_values(self.z(P, a), coef[:size]) * self.s
+        if self.aug.layers:
+            out = out + np.einsum("pcn,c->pn", self._layers(P, a)[1], coef[size:])
+        return out
 
     def table(self, coefs: np.ndarray, lin: Linearization, form: str) -> np.ndarray:
         """The ``(steps, width)`` table of ``form`` at ``lin``'s λ: the knots' coefficients and trusted
@@ -194,7 +242,8 @@ class _Fitter:
         w = np.clip((j - self.knots[a]) / (self.knots[a + 1] - self.knots[a]), 0.0, 1.0)[:, None]
         lerp = lambda v: (1 - w) * v[a] + w * v[a + 1]  # noqa: E731
         C, B = form_matrices(lin.D, form)
-        constants = {**lin.constants, "C": C, "B": B, "c": self.c, "s": self.s}
+        constants = {**lin.constants, "C": C, "B": B, "c": self.c, "s": self.s, "widths": self.widths, "T": self.T,
+                     "tau0": self.tau0}
         return self.aug.table(constants, dict(coef=lerp(coefs), lo=lerp(self.lo), hi=lerp(self.hi)))
 
 
@@ -268,9 +317,11 @@ def _setup(game: Game, settings: Iterative, k0: int) -> IterationResult:
     lin = linearization(game, settings.lam)
     lam_it = settings.iteration_lam if settings.iteration_lam is not None else _iteration_lam(lin, settings)
     basis = LegendreBasis(game.n, settings.degree_for(game.n))
-    aug = ValueAugmentation(game.n, game.m, game.l, game.k, basis)
+    sigma_b = _boundary_noise(game, lin)
+    scales = settings.layers if sigma_b > 0 else ()
+    aug = ValueAugmentation(game.n, game.m, game.l, game.k, basis, len(scales), game.safe_set if scales else None)
     levels = level_steps(k0, game.steps, settings.levels, settings.grading)
-    fitter = _Fitter(aug, levels, game, settings.ridge)
+    fitter = _Fitter(aug, levels, game, settings.ridge, scales, sigma_b)
     lin_it = linearization(game, lam_it)
     return IterationResult(settings=settings, linearization=lin, iteration_linearization=lin_it,
                            structure=game.structure.augmented(aug), fitter=fitter,
@@ -296,13 +347,20 @@ def _tail_steps(game: Game, lin: Linearization, k0: int, settings: Iterative) ->
     left = game.steps - k0
     if settings.picard_tail is not None:
         return int(round(float(settings.picard_tail) * left))
-    coords = sorted(game.safe_set.coords)
-    var = np.linalg.eigvalsh(lin.A[np.ix_(coords, coords)]).min() if coords else 0.0
-    if var <= 1e-12 * max(np.max(np.abs(lin.A)), 1e-300):
+    var = _boundary_noise(game, lin) ** 2
+    if not var:
         return 0  # no noise across the boundary: no diffusive layer
     push = np.linalg.norm(sign_split(lin.D)[1], 2)  # ‖D₋‖: the drift towards the exit
     tau = 4.0 * push * float(game.eta) * game.dt / var
     return int(min(np.ceil(tau / game.dt), left // 2))
+
+
+def _boundary_noise(game: Game, lin: Linearization) -> float:
+    """``σ_b``: the noise's smallest standard deviation along the safe set's coordinates (0 where it has
+    none, or where some direction across the boundary has no noise: no diffusive layer there)."""
+    coords = sorted(game.safe_set.coords)
+    var = np.linalg.eigvalsh(lin.A[np.ix_(coords, coords)]).min() if coords else 0.0
+    return float(np.sqrt(var)) if var > 1e-12 * max(np.max(np.abs(lin.A)), 1e-300) else 0.0
 
 
 class _Map:
@@ -344,7 +402,7 @@ class _Map:
             P = X[a][alive[a]]
             rest = cost[alive[a]] - before[a][alive[a]]
             shift = float(np.min(rest)) if rest.size else 0.0
-            F = f.features(P)
+            F = f.features(P, a)
             w = np.exp(-(rest - shift) / lam)
             # ξ̂ e^{shift/λ} at the states; a conditional mean lies within the range of what is averaged,
             # and a polynomial that leaves it (a negative ξ̂ where the weights are steep) would give a
@@ -355,7 +413,7 @@ class _Map:
         new[0] = new[1]  # the start level has one state: the first level's fit holds from t0
         last = X[-1][alive[-1]]
         psi = np.asarray(self.psi(jnp.asarray(last, self.dtype)), float) if last.size else np.zeros(0)
-        new[-1] = f.fit(f.features(last), psi)
+        new[-1] = f.fit(f.features(last, len(f.knots) - 1), psi)
         return new, J_x, points
 
 
@@ -370,6 +428,7 @@ def iterate(game: Game, x: np.ndarray, k0: int, opts: EngineOptions, settings: I
     for a in range(1, len(result.fitter.knots)):  # the trusted ranges of the levels (T: the last level's)
         result.fitter.trust(a, X[min(a, X.shape[0] - 1)][alive[min(a, X.shape[0] - 1)]])
     result.fitter.lo[0], result.fitter.hi[0] = result.fitter.lo[1], result.fitter.hi[1]
+    result.fitter.use_layers(settings.layer_reach, sorted(game.safe_set.coords))
     mixer = _Anderson(int(settings.anderson))
     coefs, prev_J = np.zeros_like(result.coefs), None
     # where D = 0 (Assumption 1 holds with the answers' λ) one iteration fits the value for the
@@ -384,7 +443,7 @@ def iterate(game: Game, x: np.ndarray, k0: int, opts: EngineOptions, settings: I
                          time.perf_counter() - t_it)
         result.history.append(record)
         prev_J = J_x
-        done = result.linearization.exact or (it > 1 and record["grad_change"] <= settings.tol
+        done = result.linearization.exact or (it > 1 and record["grad_change"] <= settings.grad_tol
                                               and record["value_change"] <= settings.tol * max(abs(J_x), 1e-12))
         coefs = new if done else coefs + settings.damping * (mixer(coefs, new) - coefs)
         if done:
@@ -397,7 +456,8 @@ def iterate(game: Game, x: np.ndarray, k0: int, opts: EngineOptions, settings: I
                       "(docs/iterative.md)", RuntimeWarning, stacklevel=3)
     elif not result.converged:
         warnings.warn(f"method='iterative' did not converge in {settings.max_iterations} iterations (last change of "
-                      f"the fitted gradient {result.history[-1]['grad_change']:.3g}, tol {settings.tol})",
+                      f"the fitted gradient {result.history[-1]['grad_change']:.3g}, grad_tol {settings.grad_tol}; of J "
+                      f"{result.history[-1]['value_change']:.3g}, tol {settings.tol} relative)",
                       RuntimeWarning, stacklevel=3)
     result.seconds = time.perf_counter() - t_start
     result.compilations = regression_traces() - traces
