@@ -34,7 +34,7 @@ import numpy as np
 
 from ..game import Augmentation
 from ..sets import SafeSet
-from .basis import SQRT_2_PI, LegendreBasis
+from .basis import LegendreBasis, layer_slope
 
 __all__ = ["FORMS", "form_matrices", "sign_split", "ValueAugmentation"]
 
@@ -140,7 +140,7 @@ class ValueAugmentation(Augmentation):
         d, grad_d = jax.value_and_grad(self.safe_set.signed_distance)(x)
         root = jnp.sqrt(jnp.maximum(row[o["T"]][0] - t, 0.0) + row[o["tau0"]][0])
         widths, size = row[o["widths"]], self.basis.size
-        slope = sum(coef[size + j] * (-SQRT_2_PI) * jnp.exp(-0.5 * (d / (widths[j] * root)) ** 2) / (widths[j] * root)
+        slope = sum(coef[size + j] * layer_slope(d / (widths[j] * root), jnp.exp) / (widths[j] * root)
                     for j in range(self.layers))
         return [q[i] + slope * grad_d[i] for i in range(self.n)]
 

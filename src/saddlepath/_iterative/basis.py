@@ -140,6 +140,6 @@ def layer_profile(z: np.ndarray) -> np.ndarray:
     return erfc(np.asarray(z, float) / np.sqrt(2.0))
 
 
-def layer_slope(z: np.ndarray) -> np.ndarray:
-    """``g′(z) = −√(2/π) e^{−z²/2}`` (host; the kernels write it with ``jax.numpy``)."""
-    return -SQRT_2_PI * np.exp(-0.5 * np.asarray(z, float) ** 2)
+def layer_slope(z, exp=np.exp):
+    """``g′(z) = −√(2/π) e^{−z²/2}``: on the host with NumPy's ``exp``, in the kernels with ``jnp.exp``."""
+    return -SQRT_2_PI * exp(-0.5 * z * z)

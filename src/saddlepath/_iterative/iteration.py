@@ -492,9 +492,9 @@ def _record(it: int, fitter: _Fitter, points: list, new: np.ndarray, old: np.nda
     if old is None:
         change = float("nan")
     else:
-        num = sum(float(np.sum((fitter.gradient(P, new[a], a) - fitter.gradient(P, old[a], a)) ** 2))
-                  for a, P in enumerate(points) if P.size)
-        den = sum(float(np.sum(fitter.gradient(P, new[a], a) ** 2)) for a, P in enumerate(points) if P.size)
+        pairs = [(fitter.gradient(P, new[a], a), fitter.gradient(P, old[a], a)) for a, P in enumerate(points) if P.size]
+        num = sum(float(np.sum((g_new - g_old) ** 2)) for g_new, g_old in pairs)
+        den = sum(float(np.sum(g_new ** 2)) for g_new, _ in pairs)
         change = float(np.sqrt(num / den)) if den > 0 else 0.0
     return dict(iteration=it, value=J_x, value_change=float("nan") if prev_J is None else abs(J_x - prev_J),
                 grad_change=change, states=int(sum(P.shape[0] for P in points)), seconds=seconds)
