@@ -44,6 +44,7 @@ nav:
   - Importance sampling: importance-sampling.md
   - Reliability verdict: verdict.md
   - Risk and η: risk.md
+  - Time step: time-step.md
   - PDE references: pde.md
   - Beyond Assumption 1: iterative.md
   - Engine design: engine.md

@@ -45,8 +45,8 @@ def cpu_extensions() -> list[str]:
 
 def timed(game, agent: str, runs: int, samples: int, importance, batch: int | None) -> dict:
     t = time.perf_counter()
-    ro = sp.simulate(game, X0, runs=runs, samples=samples, seed=0, agent=agent, importance=importance, progress=False,
-                     batch=batch)
+    ro = sp.simulate(game, X0, runs=runs, samples=samples, seed=0, agent=agent, run=sp.RunOptions(batch=batch, progress=False),
+                     proposal=importance)
     wall = time.perf_counter() - t
     auto = ro.extra.get("auto") or {}
     lo, hi = ro.ci

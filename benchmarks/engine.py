@@ -132,12 +132,12 @@ def main(argv=None):
     if not a.no_closed_loop:
         g = sp.examples.unicycle(gamma2=3.0, eta=1.0)
         t = time.perf_counter()
-        sp.simulate(g, x_u, runs=1, samples=10_000, seed=0, proposal=None, progress=False)
+        sp.simulate(g, x_u, runs=1, samples=10_000, seed=0, proposal=None, run=sp.RunOptions(progress=False))
         first = time.perf_counter() - t
         runs = []
         for s in (1, 2):
             t = time.perf_counter()
-            r = sp.simulate(g, x_u, runs=1, samples=10_000, seed=s, proposal=None, progress=False)
+            r = sp.simulate(g, x_u, runs=1, samples=10_000, seed=s, proposal=None, run=sp.RunOptions(progress=False))
             runs.append(dict(seconds=time.perf_counter() - t, failed=bool(r.failed[0])))
         res["closed_loop_unicycle_run"] = dict(game="unicycle gamma2=3 eta=1", samples=10_000, decisions=1000,
                                                first_run_with_compile_s=first, runs=runs,

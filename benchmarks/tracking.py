@@ -90,9 +90,11 @@ def main() -> None:
         series = [("plain", a.plain_samples, False)]
         series += [(f"tracking S={S}", S, prop) for S in (int(v) for v in a.samples.split(",") if v)]
         for name, S, imp in series:
-            sp.simulate(game, x0, runs=1, samples=S, seed=99, importance=imp, batch=a.runs, progress=False)  # compile
+            sp.simulate(game, x0, runs=1, samples=S, seed=99, run=sp.RunOptions(batch=a.runs, progress=False),
+                        proposal=imp)  # compile
             t = time.perf_counter()
-            ro = sp.simulate(game, x0, runs=a.runs, samples=S, seed=0, importance=imp, batch=a.runs, progress=False)
+            ro = sp.simulate(game, x0, runs=a.runs, samples=S, seed=0, run=sp.RunOptions(batch=a.runs, progress=False),
+                             proposal=imp)
             sec = time.perf_counter() - t
             cl[name] = dict(samples=S, runs=a.runs, seconds_per_run=sec / a.runs, failure_probability=ro.failure_probability,
                             ci=list(ro.ci), ess_median=float(np.nanmedian(ro.ess)),

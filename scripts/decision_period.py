@@ -51,7 +51,7 @@ def row(ro: sp.Rollouts, seconds: float) -> dict:
 
 def play(game, x0, **kw) -> dict:
     t = time.perf_counter()
-    ro = sp.simulate(game, x0, progress=False, **kw)
+    ro = sp.simulate(game, x0, **kw, run=sp.RunOptions(progress=False))
     out = row(ro, time.perf_counter() - t)
     print(json.dumps({k: kw.get(k) for k in ("decisions", "samples", "runs")} | out, default=str), flush=True)
     return out

@@ -51,8 +51,8 @@ def main(argv=None) -> dict:
         pred = before["predicted"] if "predicted" in before else predicted_failure(game, X0)
         t = time.perf_counter()
         first = int(before["runs"])
-        ro = sp.simulate(game, X0, runs=first + args.runs, samples=args.samples, seed=0, progress=False,
-                         skip=range(first))
+        ro = sp.simulate(game, X0, runs=first + args.runs, samples=args.samples, seed=0,
+                         run=sp.RunOptions(progress=False, skip=range(first)))
         runs, failures = first + ro.runs, int(before["failures"]) + int(np.sum(ro.failed))
         lo, hi = sp._stats.wilson_interval(failures, runs)
         row = dict(dt=dt, steps=game.steps, predicted=pred, runs=runs, failures=failures, played=failures / runs,

@@ -1,6 +1,8 @@
 """Bit-level fingerprint of saddlepath's numbers, to check that a refactoring changes none of them.
 
     python scripts/fingerprint.py OUT.json          # compute and write
+    python scripts/fingerprint.py OUT.json euler    # the same with the engine's Euler step (issue 35's default
+                                                    # is Heun's; Euler's numbers must be the old ones)
     python scripts/fingerprint.py A.json B.json     # compare two fingerprints (exit 1 on any difference)
 
 The cases: ``solve`` on both examples (plain and with a fixed proposal), an importance-sampled
@@ -35,7 +37,7 @@ def _solution(sol) -> dict:
         rel = own["rel_se"]
         d.update(xi_stderr=d["xi"] * rel, value_stderr=d["lam"] * rel, u_stderr=own["u_se"], v_stderr=own["v_se"],
                  failure_probability_stderr=own["p_fail_se"])
-    d["warnings"] = [w for w in d["warnings"] if not w.startswith("unreliable estimate")]
+    d["warnings"] = [w for w in d["warnings"] if not w.startswith(("unreliable estimate", "time step"))]
     return {k: (_digest(v) if isinstance(v, np.ndarray) else repr(v)) for k, v in d.items()
             if k not in ("seconds", "reliable", "diagnostics")}
 
@@ -46,28 +48,31 @@ def _rollouts(ro) -> dict:
     return {n: _digest(getattr(ro, n)) for n in names}
 
 
-def compute() -> dict:
+def compute(scheme: str | None = None) -> dict:
     import saddlepath as sp
     from saddlepath import examples
     from saddlepath.importance import OpenLoop
 
+    step = {} if scheme is None else dict(scheme=scheme)
+    eng = sp.EngineOptions(**step)
     out: dict = {}
     uni, pe = examples.unicycle(), examples.pursuit_evasion()
     out["solve_unicycle"] = _solution(sp.solve(uni, examples.START["unicycle"], samples=10_000, seed=3,
-                                                       proposal=None))
+                                                       proposal=None, engine=eng))
     out["solve_pe"] = _solution(sp.solve(pe, examples.START["pursuit-evasion"], samples=10_000, seed=3,
-                                                  proposal=None))
-    out["solve_pe_t1"] = _solution(sp.solve(pe, [0.2, -0.1], t=1.0, samples=4_000, seed=1, bridge=False,
-                                                     proposal=None))
+                                                  proposal=None, engine=eng))
+    out["solve_pe_t1"] = _solution(sp.solve(pe, [0.2, -0.1], t=1.0, samples=4_000, seed=1,
+                                                     proposal=None, engine=sp.EngineOptions(bridge=False, **step)))
     alpha = np.full((pe.steps, pe.k), 0.3)
     out["solve_pe_openloop"] = _solution(sp.solve(pe, examples.START["pursuit-evasion"], samples=4_000, seed=2,
-                                                  proposal=OpenLoop(alpha)))
-    ro = sp.simulate(pe, examples.START["pursuit-evasion"], runs=4, samples=1_000, seed=5, proposal=True,
-                     progress=False)
+                                                  proposal=OpenLoop(alpha), engine=eng))
+    ro = sp.simulate(pe, examples.START["pursuit-evasion"], runs=4, samples=1_000, seed=5, proposal="warm",
+                     engine=eng, run=sp.RunOptions(progress=False))
     out["closed_loop_importance_pe"] = _rollouts(ro)
     for rv in (1.5, 3.0):
         g = examples.pursuit_evasion(rv2=rv * rv)
-        ro = sp.simulate(g, examples.START["pursuit-evasion"], runs=20, samples=1_000, seed=0, progress=False)
+        ro = sp.simulate(g, examples.START["pursuit-evasion"], runs=20, samples=1_000, seed=0, engine=eng,
+                         run=sp.RunOptions(progress=False))
         out[f"pe_sweep_rv={rv}"] = _rollouts(ro)
     from saddlepath import pde
 
@@ -91,6 +96,6 @@ def compare(a: dict, b: dict) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 3:
+    if len(sys.argv) == 3 and sys.argv[2].endswith(".json"):
         sys.exit(compare(*(json.load(open(p)) for p in sys.argv[1:])))
-    json.dump(compute(), open(sys.argv[1], "w"), indent=1)
+    json.dump(compute(sys.argv[2] if len(sys.argv) == 3 else None), open(sys.argv[1], "w"), indent=1)

@@ -89,7 +89,7 @@ def closed_loop() -> dict:
     h = pde.solve_hji(game, [(-1, 1)], (161,), time_steps=80, scheme="tr-bdf2")
     grid_p = float(pde.failure_probability(game, [(-1, 1)], (161,), policy=h.policy, time_steps=80)(x0))
     t = time.perf_counter()
-    r = sp.simulate(game, x0, runs=400, samples=1_000, seed=0, method="iterative", progress=False)
+    r = sp.simulate(game, x0, runs=400, samples=1_000, seed=0, method="iterative", run=sp.RunOptions(progress=False))
     return dict(x=x0.tolist(), grid_p_fail=grid_p, runs=r.runs, samples=1_000, p_fail=r.failure_probability,
                 ci95=list(r.ci), binomial_se=float(np.sqrt(grid_p * (1 - grid_p) / r.runs)),
                 seconds=time.perf_counter() - t)
@@ -123,7 +123,7 @@ def cross_closed_loop() -> dict:
     h = _cross_grid(game)
     grid_p = float(pde.failure_probability(game, [(-1, 1)] * 2, (65, 65), policy=h.policy, time_steps=32)(x0))
     t = time.perf_counter()
-    r = sp.simulate(game, x0, runs=300, samples=2_000, seed=0, method=sp.Iterative(**CROSS), progress=False)
+    r = sp.simulate(game, x0, runs=300, samples=2_000, seed=0, method=sp.Iterative(**CROSS), run=sp.RunOptions(progress=False))
     return dict(x=x0.tolist(), grid_p_fail=grid_p, runs=r.runs, samples=2_000, p_fail=r.failure_probability,
                 ci95=list(r.ci), binomial_se=float(np.sqrt(grid_p * (1 - grid_p) / r.runs)),
                 converged=r.extra["iterative"]["converged"], seconds=time.perf_counter() - t)

@@ -200,7 +200,7 @@ def chance_constraint(runs: int) -> dict:
         new = auto_proposal(g, X0, 0, seed=0)
         sol, sec, _ = _solve(g, X0, samples=10_000, seed=0)
         t = time.perf_counter()
-        ro = sp.simulate(g, X0, runs=runs, samples=300, seed=0, progress=False)
+        ro = sp.simulate(g, X0, runs=runs, samples=300, seed=0, run=sp.RunOptions(progress=False))
         lo, hi = ro.ci
         out[f"{target:g}"] = dict(
             eta=eta, v1_method=old.method, v1_pilot_ess_fraction=old.pilot_ess_fraction,

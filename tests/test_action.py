@@ -68,7 +68,7 @@ def test_minimum_action_linear_game_is_exact(linear):
     assert ma.survival == 1.0 and ma.path.shape == (linear.steps + 1, 2)
     # no curvature: the tracking gains vanish
     assert np.all(tracking_gains(linear, ma) == 0.0)
-    sol = sp.solve(linear, x0, samples=2000, seed=1, proposal=tracking_proposal(linear, x0, ma=ma))
+    sol = sp.solve(linear, x0, samples=2000, seed=1, proposal=tracking_proposal(linear, x0, ma=ma), time_step=False)
     assert sol.ess == pytest.approx(2000, rel=1e-4)
     assert abs(sol.log_xi - exact) < 1e-3
     # equal weights, but u* still averages the sampled first-step noise: within its standard error
@@ -88,9 +88,9 @@ def test_tracking_proposal_lq_game_near_zero_variance(quadratic):
         / quadratic.lam
     assert abs(exact - cont) < 0.05 * abs(cont)
     prop = tracking_proposal(quadratic, x0)
-    sol = sp.solve(quadratic, x0, samples=4000, seed=2, proposal=prop)
-    ol = sp.solve(quadratic, x0, samples=4000, seed=2, proposal=OpenLoop(prop.alpha, start=0))
-    plain = sp.solve(quadratic, x0, samples=4000, seed=3, proposal=None)
+    sol = sp.solve(quadratic, x0, samples=4000, seed=2, proposal=prop, time_step=False)
+    ol = sp.solve(quadratic, x0, samples=4000, seed=2, proposal=OpenLoop(prop.alpha, start=0), time_step=False)
+    plain = sp.solve(quadratic, x0, samples=4000, seed=3, proposal=None, time_step=False)
     assert sol.ess > 0.99 * 4000, sol.ess
     assert ol.ess < 0.9 * 4000 and plain.ess < 0.9 * 4000, (ol.ess, plain.ess)
     ok, z = close(sol.log_xi, exact, sol.xi_stderr / sol.xi, 0.0)
@@ -112,8 +112,8 @@ def test_tracking_proposal_agrees_with_plain(name):
         game, x0, stiffness = unicycle(T=2.0), np.array(START["unicycle"]), 0.0
     prop = dataclasses.replace(tracking_proposal(game, x0, stiffness=stiffness, defensive=0.1), min_ess=0)
     assert np.abs(tracking_gains(game, minimum_action(game, x0), stiffness=stiffness)).max() > 0
-    a = sp.solve(game, x0, samples=10_000, seed=40, proposal=None)
-    b = sp.solve(game, x0, samples=10_000, seed=41, proposal=prop)
+    a = sp.solve(game, x0, samples=10_000, seed=40, proposal=None, time_step=False)
+    b = sp.solve(game, x0, samples=10_000, seed=41, proposal=prop, time_step=False)
     for q, va, vb, sa, sb in [("xi", a.xi, b.xi, a.xi_stderr, b.xi_stderr),
                               ("u", a.u, b.u, a.u_stderr, b.u_stderr),
                               ("v", a.v, b.v, a.v_stderr, b.v_stderr)]:
@@ -127,14 +127,14 @@ def test_fixed_proposal_in_closed_loop(quadratic):
     counts as degenerate reproduces the plain closed loop exactly (every decision falls back)."""
     x0 = np.array([0.3, -0.2])
     prop = tracking_proposal(quadratic, x0)
-    plain = sp.simulate(quadratic, x0, proposal=False, runs=2, samples=400, seed=5, progress=False)
-    imp = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, proposal=prop, progress=False)
+    plain = sp.simulate(quadratic, x0, proposal=None, runs=2, samples=400, seed=5, run=sp.RunOptions(progress=False))
+    imp = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, proposal=prop, run=sp.RunOptions(progress=False))
     assert imp.extra["importance"] and sum(imp.extra["fallbacks"]) == 0
     # the ESS deficit 1 − ESS/S: under 1 % at every decision with the proposal, ~10 % plain
     worst, typical = 400 - np.nanmin(imp.ess), 400 - np.nanmedian(plain.ess)
     assert worst < 0.2 * typical, (worst, typical)
     never = dataclasses.replace(prop, min_ess=401, fallback=True)
-    fb = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, proposal=never, progress=False)
+    fb = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, proposal=never, run=sp.RunOptions(progress=False))
     assert fb.extra["fallbacks"] == [quadratic.steps] * 2
     np.testing.assert_array_equal(fb.trajectories, plain.trajectories)
     np.testing.assert_allclose(fb.agent_cost, plain.agent_cost, rtol=1e-12)
@@ -203,8 +203,8 @@ def test_warm_start_on_a_feedback_proposal(quadratic):
     # starting at the (near) optimum an update can only add its sampling noise: a small step keeps it
     # there (with the default step 0.5 and 400 paths the ESS drifts down to ~50 before a fallback resets it)
     slow = WarmStart(proposal=prop, step=0.1)
-    ro = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, proposal=slow, progress=False)
-    plain = sp.simulate(quadratic, x0, proposal=False, runs=2, samples=400, seed=5, progress=False)
+    ro = sp.simulate(quadratic, x0, runs=2, samples=400, seed=5, proposal=slow, run=sp.RunOptions(progress=False))
+    plain = sp.simulate(quadratic, x0, proposal=None, runs=2, samples=400, seed=5, run=sp.RunOptions(progress=False))
     worst, typical = 400 - np.nanmin(ro.ess), 400 - np.nanmedian(plain.ess)
     assert worst < 0.5 * typical, (worst, typical)
 
@@ -225,9 +225,9 @@ def test_tracking_proposals_are_data_to_one_compiled_estimator(quadratic):
     j = 7
     expect = prop.alpha[j] + prop.gains[j] @ (prop.nominal[j] - x)
     np.testing.assert_allclose(prop.drift(x, j), expect, rtol=1e-5, atol=1e-6)
-    a = sp.solve(quadratic, x0, samples=2000, seed=2, proposal=prop)
+    a = sp.solve(quadratic, x0, samples=2000, seed=2, proposal=prop, time_step=False)
     traces = trace_count()
-    b = sp.solve(quadratic, x1, samples=2000, seed=2, proposal=tracking_proposal(quadratic, x1))
+    b = sp.solve(quadratic, x1, samples=2000, seed=2, proposal=tracking_proposal(quadratic, x1), time_step=False)
     assert trace_count() == traces
     assert b.ess > 0.9 * 2000
     K, xb, t0, dt = jnp.asarray(prop.gains, jnp.float32), jnp.asarray(prop.nominal, jnp.float32), quadratic.t0, quadratic.dt
@@ -236,7 +236,7 @@ def test_tracking_proposals_are_data_to_one_compiled_estimator(quadratic):
         step = jnp.clip(jnp.round((t - t0) / dt).astype(jnp.int32), 0, quadratic.steps - 1)
         return K[step] @ (xb[step] - x)
 
-    c = sp.solve(quadratic, x0, samples=2000, seed=2, proposal=FeedbackProposal(fn, alpha=prop.alpha, start=0))
+    c = sp.solve(quadratic, x0, samples=2000, seed=2, proposal=FeedbackProposal(fn, alpha=prop.alpha, start=0), time_step=False)
     np.testing.assert_allclose(c.u, a.u, rtol=1e-4, atol=1e-5)
     assert c.log_xi == pytest.approx(a.log_xi, abs=1e-5)
     with pytest.raises(ValueError, match="alpha \\(N, k\\), gains \\(N, k, n\\)"):

@@ -59,7 +59,7 @@ def test_simulate_importance_options(capsys):
                  "--warmup", "1"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["importance"] is True and d["runs"] == 2
-    with pytest.raises(SystemExit, match="not --importance plain"):
+    with pytest.raises(SystemExit, match="not --proposal plain"):
         main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--importance", "plain", "--defensive", "0.2"])
     # the default is automatic importance sampling (plain sampling on pursuit–evasion, whose weights are fine)
     assert main(["simulate", "pursuit-evasion", "--runs", "2", *SMALL, "--json", "--no-progress"]) == 0

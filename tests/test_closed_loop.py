@@ -38,8 +38,8 @@ def test_failure_probability_exact_with_bridge(mu):
     Brownian motion, whose exit probability is known exactly. With the bridge correction the
     coarse grid (dt = 0.1) is exact, so P_fail must match within its binomial error."""
     game = _bm_game()
-    ro = sp.simulate(game, [0.0], proposal=False, runs=4000, samples=2, seed=1, agent=lambda x, t: x * 0 + mu, adversary="none",
-                     progress=False)
+    ro = sp.simulate(game, [0.0], proposal=None, runs=4000, samples=2, seed=1, agent=lambda x, t: x * 0 + mu, adversary="none",
+                     run=sp.RunOptions(progress=False))
     exact = first_passage(0.0, 1.0, mu, 1.0, 1.0)
     lo, hi = ro.ci
     assert abs(_z(ro, exact)) < 4, (ro.failure_probability, exact)
@@ -49,16 +49,16 @@ def test_failure_probability_exact_with_bridge(mu):
 def test_plain_grid_check_is_biased_in_the_closed_loop():
     """Without the bridge the same closed loop misses excursions between grid points."""
     game = _bm_game()
-    ro = sp.simulate(game, [0.0], proposal=False, runs=4000, samples=2, seed=1, agent="none", adversary="none", bridge=False,
-                     progress=False)
+    ro = sp.simulate(game, [0.0], proposal=None, runs=4000, samples=2, seed=1, agent="none", adversary="none",
+                     engine=sp.EngineOptions(bridge=False), run=sp.RunOptions(progress=False))
     exact = first_passage(0.0, 1.0, 0.0, 1.0, 1.0)
     assert _z(ro, exact) < -8, ro.failure_probability
 
 
 def test_exit_time_and_costs_are_recorded():
     game = _bm_game(T=0.5, dt=0.05)
-    ro = sp.simulate(game, [0.5], proposal=False, runs=64, samples=2, seed=3, agent=lambda x, t: x * 0 + 0.5, adversary="none",
-                     progress=False)
+    ro = sp.simulate(game, [0.5], proposal=None, runs=64, samples=2, seed=3, agent=lambda x, t: x * 0 + 0.5, adversary="none",
+                     run=sp.RunOptions(progress=False))
     f = ro.failed
     assert f.any() and (~f).any()
     assert np.all(np.isnan(ro.exit_time[~f])) and np.all((ro.exit_time[f] > 0) & (ro.exit_time[f] <= 0.5 + 1e-9))
@@ -78,20 +78,20 @@ def test_exit_time_and_costs_are_recorded():
 def test_saddle_closed_loop_batch_independent_and_reproducible():
     """A run's randomness depends only on (seed, run): batching must not change any run."""
     game = _bm_game(T=0.3, dt=0.05, with_adversary=True)
-    a = sp.simulate(game, [0.2], proposal=False, runs=4, samples=256, seed=5, batch=4, progress=False)
-    b = sp.simulate(game, [0.2], proposal=False, runs=4, samples=256, seed=5, batch=1, progress=False)
-    c = sp.simulate(game, [0.2], proposal=False, runs=4, samples=256, seed=5, batch=4, progress=False)
+    a = sp.simulate(game, [0.2], proposal=None, runs=4, samples=256, seed=5, run=sp.RunOptions(batch=4, progress=False))
+    b = sp.simulate(game, [0.2], proposal=None, runs=4, samples=256, seed=5, run=sp.RunOptions(batch=1, progress=False))
+    c = sp.simulate(game, [0.2], proposal=None, runs=4, samples=256, seed=5, run=sp.RunOptions(batch=4, progress=False))
     for name in ("failed", "agent_cost", "adversary_energy", "trajectories"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-6, atol=1e-7)
         np.testing.assert_array_equal(getattr(a, name), getattr(c, name))
-    d = sp.simulate(game, [0.2], proposal=False, runs=4, samples=256, seed=6, batch=4, progress=False)
+    d = sp.simulate(game, [0.2], proposal=None, runs=4, samples=256, seed=6, run=sp.RunOptions(batch=4, progress=False))
     assert not np.array_equal(a.trajectories, d.trajectories)
 
 
 def test_saddle_controls_match_solve_along_the_run():
     """The first decision of a closed-loop run is the saddle point that `solve` reports."""
     game = _bm_game(T=0.3, dt=0.05, with_adversary=True)
-    ro = sp.simulate(game, [0.2], proposal=False, runs=1, samples=4096, seed=0, progress=False)
+    ro = sp.simulate(game, [0.2], proposal=None, runs=1, samples=4096, seed=0, run=sp.RunOptions(progress=False))
     # the adversary plays v* = -u*/γ² (here G_v = G_u = 1, R_v = 4): its energy is 1/16 of the agent's
     u2 = 2 * (ro.agent_cost[0] - (1.0 if ro.failed[0] else 0.0))  # ∫u² dt (V = ψ = 0)
     assert ro.adversary_energy[0] == pytest.approx(u2 / 16, rel=1e-4)
@@ -100,11 +100,11 @@ def test_saddle_controls_match_solve_along_the_run():
 def test_policies_validation():
     game = _bm_game()
     with pytest.raises(ValueError, match="unknown agent policy"):
-        sp.simulate(game, [0.0], proposal=False, runs=1, samples=2, agent="clever", progress=False)
+        sp.simulate(game, [0.0], proposal=None, runs=1, samples=2, agent="clever", run=sp.RunOptions(progress=False))
     with pytest.raises(ValueError, match="unknown adversary policy .unaware."):
-        sp.simulate(game, [0.0], proposal=False, runs=1, samples=2, adversary="unaware", progress=False)
+        sp.simulate(game, [0.0], proposal=None, runs=1, samples=2, adversary="unaware", run=sp.RunOptions(progress=False))
     with pytest.raises(ValueError, match="outside the safe set"):
-        sp.simulate(game, [2.0], proposal=False, runs=1, samples=2, progress=False)
+        sp.simulate(game, [2.0], proposal=None, runs=1, samples=2, run=sp.RunOptions(progress=False))
     assert Scaled(0.5).scale == 0.5
 
 
@@ -129,27 +129,29 @@ def test_user_defined_policy_in_the_closed_loop():
     Scaled(0.5) does (same estimates, same noise) and records no noise energy of its own; a fixed one
     needs no estimator and plays its constant."""
     game = _bm_game(T=0.3, dt=0.05, with_adversary=True)
-    mine = sp.simulate(game, [0.2], proposal=False, runs=3, samples=256, seed=5, agent=HalfSaddle(), adversary=HalfSaddle(),
-                       progress=False)
-    ref = sp.simulate(game, [0.2], proposal=False, runs=3, samples=256, seed=5, agent=Scaled(0.5), adversary=Scaled(0.5),
-                      progress=False)
+    mine = sp.simulate(game, [0.2], proposal=None, runs=3, samples=256, seed=5, agent=HalfSaddle(), adversary=HalfSaddle(),
+                       run=sp.RunOptions(progress=False))
+    ref = sp.simulate(game, [0.2], proposal=None, runs=3, samples=256, seed=5, agent=Scaled(0.5), adversary=Scaled(0.5),
+                      run=sp.RunOptions(progress=False))
     for name in ("trajectories", "failed", "agent_cost", "adversary_energy", "ess"):
         np.testing.assert_array_equal(getattr(mine, name), getattr(ref, name))
     assert mine.agent == mine.adversary == "HalfSaddle"
     assert np.all(mine.agent_noise_energy == 0) and np.all(ref.agent_noise_energy > 0)
-    pushed = sp.simulate(game, [0.2], proposal=False, runs=2, samples=2, seed=5, agent=Push(), adversary="none", progress=False)
+    pushed = sp.simulate(game, [0.2], proposal=None, runs=2, samples=2, seed=5, agent=Push(), adversary="none",
+                         run=sp.RunOptions(progress=False))
     assert np.all(np.isnan(pushed.ess))  # no decision was estimated
     dur = np.where(pushed.failed, pushed.exit_time, 0.3)
     assert np.allclose(pushed.agent_cost, 0.5 * 0.3**2 * dur + np.where(pushed.failed, 1.0, 0.0), atol=1e-5)
 
 
 def test_engine_options_and_shortcuts():
-    """``options=`` is the engine's options object; ``bridge``/``dtype`` are shortcuts that must agree with it."""
+    """``engine=`` is the engine's options object; the old shortcuts ``bridge``/``dtype`` (deprecated) must agree
+    with it."""
     game = _bm_game(T=0.3, dt=0.05)
-    a = sp.simulate(game, [0.0], proposal=False, runs=4, samples=2, seed=1, agent="none", adversary="none", bridge=False,
-                    progress=False)
-    b = sp.simulate(game, [0.0], proposal=False, runs=4, samples=2, seed=1, agent="none", adversary="none",
-                    options=EngineOptions(bridge=False), progress=False)
+    a = sp.simulate(game, [0.0], proposal=None, runs=4, samples=2, seed=1, agent="none", adversary="none",
+                    engine=sp.EngineOptions(bridge=False), run=sp.RunOptions(progress=False))
+    b = sp.simulate(game, [0.0], proposal=None, runs=4, samples=2, seed=1, agent="none", adversary="none",
+                    engine=EngineOptions(bridge=False), run=sp.RunOptions(progress=False))
     np.testing.assert_array_equal(a.trajectories, b.trajectories)
     assert a.bridge is b.bridge is False
     with pytest.raises(ValueError, match="bridge=True.*options has False"):
@@ -163,18 +165,18 @@ def test_unaware_agent_uses_single_agent_lambda():
     game = _bm_game(T=0.3, dt=0.05, with_adversary=True)
     assert game.without_adversary().lam == pytest.approx(1.0)
     assert game.lam == pytest.approx(1.0 / (1 - 1 / 4))
-    aware = sp.simulate(game, [0.5], proposal=False, runs=8, samples=512, seed=2, agent="saddle", adversary="none",
-                        progress=False)
-    unaware = sp.simulate(game, [0.5], proposal=False, runs=8, samples=512, seed=2, agent="unaware", adversary="none",
-                        progress=False)
+    aware = sp.simulate(game, [0.5], proposal=None, runs=8, samples=512, seed=2, agent="saddle", adversary="none",
+                        run=sp.RunOptions(progress=False))
+    unaware = sp.simulate(game, [0.5], proposal=None, runs=8, samples=512, seed=2, agent="unaware", adversary="none",
+                          run=sp.RunOptions(progress=False))
     # same noise, different policies: trajectories differ
     assert not np.allclose(aware.trajectories, unaware.trajectories)
 
 
 def test_importance_sampled_closed_loop_runs_and_is_reproducible():
     game = _bm_game(T=0.3, dt=0.05, with_adversary=True)
-    a = sp.simulate(game, [0.5], runs=3, samples=256, seed=4, proposal=True, progress=False)
-    b = sp.simulate(game, [0.5], runs=3, samples=256, seed=4, proposal=True, progress=False)
+    a = sp.simulate(game, [0.5], runs=3, samples=256, seed=4, proposal="warm", run=sp.RunOptions(progress=False))
+    b = sp.simulate(game, [0.5], runs=3, samples=256, seed=4, proposal="warm", run=sp.RunOptions(progress=False))
     np.testing.assert_array_equal(a.trajectories, b.trajectories)
     assert a.extra["importance"] and len(a.extra["fallbacks"]) == 3
     assert np.all(np.isfinite(a.ess[:, 0])) and np.all(a.ess[:, 0] > 1)
@@ -189,7 +191,7 @@ def test_noise_energy_of_estimated_controls():
     c, sig, T = 0.3, 0.5, 1.0
     game = sp.Game(safe_set=sp.sets.Everywhere(), G_u=np.eye(2), Sigma=sig * np.eye(2), R_u=np.eye(2), eta=1.0,
                    T=T, dt=0.02, psi=lambda x: c * x[0], state_dim=2)
-    ro = sp.simulate(game, [0.1, 0.0], proposal=False, runs=200, samples=200, seed=3, progress=False)
+    ro = sp.simulate(game, [0.1, 0.0], proposal=None, runs=200, samples=200, seed=3, run=sp.RunOptions(progress=False))
     exact = c * 0.1 - 0.5 * c**2 * T
     corrected = ro.agent_cost - ro.agent_noise_energy
     se = np.std(corrected, ddof=1) / np.sqrt(ro.runs)

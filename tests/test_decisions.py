@@ -59,7 +59,7 @@ def game():
 def held(game):
     """The fixed loop holding the exact saddle drift over Δ: 2000 runs (no estimator: a few seconds)."""
     return sp.simulate(game, [0.0], runs=RUNS, samples=2, seed=11, agent=ExactSaddle(game), adversary="none",
-                       progress=False)
+                       run=sp.RunOptions(progress=False))
 
 
 def _binomial_close(ro, p_ref: float, err: float = 0.0, z: float = 3.0) -> bool:
@@ -84,7 +84,7 @@ def test_the_held_saddle_loop_matches_the_sampled_data_chain(game, held):
 
 def test_a_decision_period_of_two_steps_matches_the_chain(game):
     ro = sp.simulate(game, [0.0], runs=RUNS, samples=2, seed=12, agent=ExactSaddle(game), adversary="none",
-                     decision_period=2 * game.dt, progress=False)
+                     decision_period=2 * game.dt, run=sp.RunOptions(progress=False))
     ref = pde.held_failure_probability(game, 0.0, 2 * game.dt, "saddle")
     assert np.all(ro.decisions <= game.steps // 2)
     assert _binomial_close(ro, ref.probability, ref.error), (ro.failure_probability, ref.probability)
@@ -95,7 +95,7 @@ def test_adaptive_decisions_fail_at_least_three_times_less(game, held):
     than the fixed loop (2000 runs each, the same Brownian paths; measured 38 against 154), at a few extra
     decisions per run.  (The first default, 4 halvings with floor Δ/16, gave 57: the exact drift is singular at the wall.)"""
     ro = sp.simulate(game, [0.0], runs=RUNS, samples=2, seed=11, agent=ExactSaddle(game), adversary="none",
-                     decisions=sp.AdaptiveDecisions(levels=6), progress=False)
+                     decisions=sp.AdaptiveDecisions(levels=6), run=sp.RunOptions(progress=False))
     fixed, adaptive = int(np.sum(held.failed)), int(np.sum(ro.failed))
     assert 3 * adaptive < fixed, (adaptive, fixed)
     assert ro.decisions.mean() > held.decisions.mean()
@@ -116,11 +116,11 @@ def test_estimates_between_grid_points(game):
     """solve at a time between grid points: the paths start there and reach T; ξ against the closed
     form within 4 standard errors, at a state where ξ is far from both of its limits."""
     x, t = 0.9, 0.655  # between the grid points 0.65 and 0.66
-    sol = sp.solve(game, [x], t=t, samples=40_000, seed=3, proposal=None)
+    sol = sp.solve(game, [x], t=t, samples=40_000, seed=3, proposal=None, time_step=False)
     assert sol.t == pytest.approx(t)
     ref = float(interval_xi(game, x, t))
     assert abs(sol.xi - ref) <= 4 * sol.xi_stderr, (sol.xi, ref, sol.xi_stderr)
-    on_grid = sp.solve(game, [x], t=0.65, samples=40_000, seed=3, proposal=None)
+    on_grid = sp.solve(game, [x], t=0.65, samples=40_000, seed=3, proposal=None, time_step=False)
     assert sol.xi != on_grid.xi
 
 
@@ -144,8 +144,8 @@ def test_the_controller_decides_as_simulate_does(game):
 
 def test_decision_arguments_are_checked(game):
     with pytest.raises(ValueError, match="multiple of the game's dt"):
-        sp.simulate(game, [0.0], runs=1, samples=2, agent="none", decision_period=0.015, progress=False)
+        sp.simulate(game, [0.0], runs=1, samples=2, agent="none", decision_period=0.015, run=sp.RunOptions(progress=False))
     with pytest.raises(ValueError, match="decisions must be"):
-        sp.simulate(game, [0.0], runs=1, samples=2, agent="none", decisions="sometimes", progress=False)
+        sp.simulate(game, [0.0], runs=1, samples=2, agent="none", decisions="sometimes", run=sp.RunOptions(progress=False))
     with pytest.raises(ValueError, match="tolerance"):
         sp.AdaptiveDecisions(tolerance=2.0)

@@ -25,7 +25,7 @@ def game():
 
 @pytest.fixture(scope="module")
 def solutions(game):
-    return [sp.solve(game, X0, samples=SAMPLES, seed=s, proposal=None) for s in SEEDS]
+    return [sp.solve(game, X0, samples=SAMPLES, seed=s, proposal=None, time_step=False) for s in SEEDS]
 
 
 def test_the_game(game):

@@ -62,7 +62,7 @@ def test_a_reduction_in_the_dynamics_changes_nothing():
               T=0.5, dt=0.01)
     g_sum = sp.Game(f=lambda x, t: -0.5 * x * jnp.sum(x * x), **kw)
     g_add = sp.Game(f=lambda x, t: -0.5 * x * (x[0] * x[0] + x[1] * x[1]), **kw)
-    a, b = (sp.solve(g, [0.3, -0.2], samples=4000, seed=5, proposal=None) for g in (g_sum, g_add))
+    a, b = (sp.solve(g, [0.3, -0.2], samples=4000, seed=5, proposal=None, time_step=False) for g in (g_sum, g_add))
     np.testing.assert_allclose(a.u, b.u, rtol=1e-4, atol=1e-6)
     assert a.xi == pytest.approx(b.xi, rel=1e-5) and a.exit_fraction == b.exit_fraction
 
@@ -118,10 +118,11 @@ def test_packed_inputs_round_trip(dtype):
 def test_float64_engine_agrees_with_float32():
     # the same streams in double precision (inputs packed as two words per coordinate)
     g = sp.examples.pursuit_evasion(T=0.5)
-    a = sp.solve(g, [0.3, 0.3], samples=2000, seed=3, proposal=None)
+    a = sp.solve(g, [0.3, 0.3], samples=2000, seed=3, proposal=None, time_step=False)
     was = jax.config.jax_enable_x64
     try:
-        b = sp.solve(g, [0.3, 0.3], samples=2000, seed=3, dtype="float64", proposal=None)  # switches x64 on
+        b = sp.solve(g, [0.3, 0.3], samples=2000, seed=3, proposal=None,
+                     engine=sp.EngineOptions(dtype="float64"), time_step=False)  # switches x64 on
     finally:
         jax.config.update("jax_enable_x64", was)
     assert abs(a.xi - b.xi) < 4.0 * a.xi_stderr

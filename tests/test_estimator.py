@@ -131,14 +131,16 @@ def coarse_bm():
 
 def test_bridge_exit_fraction_exact_at_coarse_dt(coarse_bm):
     p = p_exit_halfline(1.0, 1.0, 1.0)  # 0.3173
-    sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, bridge=True, compaction=False, proposal=None)
+    sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, proposal=None,
+                   engine=sp.EngineOptions(bridge=True, compaction=False), time_step=False)
     se = binomial_se(p, N_EXIT)
     assert abs(sol.exit_fraction - p) < K * se, (sol.exit_fraction, p, (sol.exit_fraction - p) / se)
 
 
 def test_grid_check_without_bridge_is_biased_low(coarse_bm):
     p = p_exit_halfline(1.0, 1.0, 1.0)
-    sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, bridge=False, compaction=False, proposal=None)
+    sol = sp.solve(coarse_bm, [0.0], samples=N_EXIT, seed=11, proposal=None,
+                   engine=sp.EngineOptions(bridge=False, compaction=False), time_step=False)
     z = (sol.exit_fraction - p) / binomial_se(p, N_EXIT)
     # discrete monitoring misses the excursions between grid points: about -22 standard errors here
     assert z < -15, z
@@ -153,7 +155,7 @@ def test_bridge_exit_fraction_with_drift(mu):
     # and Euler-Maruyama is exact for constant coefficients: the estimate is unbiased at any dt
     g = halfline_game(sigma=1.0, b=1.0, eta=1.0, T=1.0, dt=0.1, mu=mu)
     p = p_exit_halfline(1.0, 1.0, 1.0, mu=mu)  # 0.490 (mu = 0.5), 0.180 (mu = -0.5)
-    sol = sp.solve(g, [0.0], samples=N_EXIT, seed=12, compaction=False, proposal=None)
+    sol = sp.solve(g, [0.0], samples=N_EXIT, seed=12, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     assert abs(sol.exit_fraction - p) < K * binomial_se(p, N_EXIT), (sol.exit_fraction, p)
 
 
@@ -162,9 +164,10 @@ def test_bridge_exit_fraction_interval():
     # crossing probability per step is below exp(-2 * 1 * 1 / 0.1) = 2e-9, negligible
     g = sp.Game(safe_set=Box([-1.0], [1.0]), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=0.1)
     p = p_exit_interval(0.3, -1.0, 1.0, 1.0, 1.0)
-    sol = sp.solve(g, [0.3], samples=N_EXIT, seed=13, compaction=False, proposal=None)
+    sol = sp.solve(g, [0.3], samples=N_EXIT, seed=13, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     assert abs(sol.exit_fraction - p) < K * binomial_se(p, N_EXIT), (sol.exit_fraction, p)
-    sol0 = sp.solve(g, [0.3], samples=N_EXIT, seed=13, bridge=False, compaction=False, proposal=None)
+    sol0 = sp.solve(g, [0.3], samples=N_EXIT, seed=13, proposal=None, engine=sp.EngineOptions(bridge=False, compaction=False),
+                    time_step=False)
     assert (sol0.exit_fraction - p) / binomial_se(p, N_EXIT) < -15
     p_grid = p_exit_on_grid(0.3, -1.0, 1.0, 1.0, 0.1, 10)
     assert abs(sol0.exit_fraction - p_grid) < K * binomial_se(p_grid, N_EXIT), (sol0.exit_fraction, p_grid)
@@ -193,7 +196,8 @@ def check_closed_form(game, x, t, seed):
     a = B - x
     xi, dxi = halfline_xi(a, SIG, tau, lam, float(game.eta))
     u_exact = lam * dxi / xi
-    sol = sp.solve(game, [x], t=t, samples=N_XI, seed=seed, compaction=False, proposal=None)
+    sol = sp.solve(game, [x], t=t, samples=N_XI, seed=seed, proposal=None, engine=sp.EngineOptions(compaction=False),
+                   time_step=False)
     assert sol.lam == lam
     assert abs(sol.xi - xi) < K * sol.xi_stderr, (sol.xi, xi, sol.xi_stderr)
     assert abs(sol.value - (-lam * np.log(xi))) < K * sol.value_stderr
@@ -237,7 +241,8 @@ def test_two_dimensional_closed_form():
                 T=T1, dt=DT)
     xi, _ = halfline_xi(B, SIG, T1, g.lam, 1.0)
     target = halfline_u_target_at_dt(B, SIG, T1, g.lam, 1.0, DT)  # along n
-    sol = sp.solve(g, [0.0, 0.0], samples=4 * N_XI, seed=24, compaction=False, proposal=None)
+    sol = sp.solve(g, [0.0, 0.0], samples=4 * N_XI, seed=24, proposal=None, engine=sp.EngineOptions(compaction=False),
+                   time_step=False)
     assert abs(sol.xi - xi) < K * sol.xi_stderr, (sol.xi, xi, sol.xi_stderr)
     for i in range(2):
         assert abs(sol.u[i] - target * nrm[i]) < K * sol.u_stderr[i], (sol.u, target * nrm, sol.u_stderr)
@@ -275,7 +280,7 @@ def test_gradient_uses_the_first_step_noise():
     xi = 1.0 - c * 2.0 * norm.cdf(-b / np.sqrt(sig ** 2 * dt + v2))  # time-changed reflection principle
     assert Ew == pytest.approx(xi, rel=1e-7)
     u_target = sig * Ewe / Ew / np.sqrt(dt)  # u = R_u^-1 G_u M^+ Sigma m / sqrt(dt) at t = 0
-    sol = sp.solve(g, [0.0], samples=N_XI, seed=23, compaction=False, proposal=None)
+    sol = sp.solve(g, [0.0], samples=N_XI, seed=23, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     assert abs(sol.xi - xi) < K * sol.xi_stderr, (sol.xi, xi)
     assert abs(sol.u[0] - u_target) < K * sol.u_stderr[0], (sol.u, u_target, sol.u_stderr)
     assert (1 - rho) * abs(u_target) > 3 * K * sol.u_stderr[0]  # power against the wrong step
@@ -286,7 +291,8 @@ def test_reported_stderrs_match_seed_to_seed_spread(bm_game):
 
     The sample sd over R = 100 runs has relative sd 1/sqrt(2(R-1)) = 0.071; the band is 4 of those."""
     R, n = 100, 1000
-    sols = [sp.solve(bm_game, [0.0], samples=n, seed=1000 + r, compaction=False, proposal=None) for r in range(R)]
+    sols = [sp.solve(bm_game, [0.0], samples=n, seed=1000 + r, proposal=None, engine=sp.EngineOptions(compaction=False),
+                     time_step=False) for r in range(R)]
     band = K / np.sqrt(2 * (R - 1))
     for field, se_field in [("xi", "xi_stderr"), ("value", "value_stderr"), ("u", "u_stderr")]:
         est = np.array([np.atleast_1d(getattr(s, field))[0] for s in sols])
@@ -306,7 +312,7 @@ def test_underflowing_weights_exact_tilted_gaussian():
     g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=0.1,
                 psi=lambda x: 200.0 + x[0])
     x = 0.3
-    sol = sp.solve(g, [x], samples=N_EXIT, seed=31, compaction=False, proposal=None)
+    sol = sp.solve(g, [x], samples=N_EXIT, seed=31, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     rel = sol.value_stderr / sol.lam
     assert abs(sol.log_xi - (-200.0 - x + 0.5)) < K * rel
     assert abs(sol.value - (200.0 + x - 0.5)) < K * sol.value_stderr
@@ -328,7 +334,7 @@ def test_running_cost_exact_gaussian(dt):
     N = round(tau / dt)
     var = dt ** 3 * (N - 1) * N * (2 * N - 1) / 6
     log_xi, u = -x * tau + var / 2, -dt * (N - 1)
-    sol = sp.solve(g, [x], samples=N_EXIT, seed=33, compaction=False, proposal=None)
+    sol = sp.solve(g, [x], samples=N_EXIT, seed=33, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     rel = sol.value_stderr / sol.lam
     assert abs(sol.log_xi - log_xi) < K * rel, (sol.log_xi, log_xi, rel)
     assert abs(sol.value - (-log_xi)) < K * sol.value_stderr
@@ -341,7 +347,7 @@ def test_running_cost_exact_gaussian(dt):
 def test_equal_weights_give_exact_desirability():
     # V = psi = 0 and nowhere to exit: every weight is 1, so xi = 1, J = 0, ESS = N exactly
     g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[0.7]], R_u=1.0, eta=1.0, T=1.0, dt=0.1)
-    sol = sp.solve(g, [0.0], samples=512, seed=32, proposal=None)
+    sol = sp.solve(g, [0.0], samples=512, seed=32, proposal=None, time_step=False)
     assert sol.xi == pytest.approx(1.0, abs=1e-6)
     assert sol.value == pytest.approx(0.0, abs=1e-6)
     assert sol.xi_stderr == pytest.approx(0.0, abs=1e-6)
@@ -358,7 +364,8 @@ N_UNI = 4000
 @pytest.mark.parametrize("gamma2", [2.0, 7.0])
 def test_unicycle_matches_authors_scalar_formulas(unicycle_game, gamma2):
     g = unicycle_game(gamma2)
-    sol = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=41, compaction=gamma2 == 2.0, proposal=None)
+    sol = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=41, proposal=None, engine=sp.EngineOptions(compaction=gamma2 == 2.0),
+                   time_step=False)
     sigma, dt = 0.1, 0.01
     m = sol.noise_mean
     assert m.shape == (2,)
@@ -384,7 +391,7 @@ def test_unicycle_agent_speeds_up_towards_the_target(unicycle_game):
     over 12 independent estimates: at least 10 positive has probability 1.9 % if u_x had
     median 0."""
     g = unicycle_game(2.0)
-    sols = [sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=seed, proposal=None) for seed in range(100, 112)]
+    sols = [sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=seed, proposal=None, time_step=False) for seed in range(100, 112)]
     u = np.array([s.u[0] for s in sols])
     v = np.array([s.v[0] for s in sols])
     assert np.sum(u > 0) >= 10
@@ -396,8 +403,9 @@ def test_unicycle_bridge_is_trivial(unicycle_game):
     # the positions carry no noise: the bridge correction is exactly zero
     g = unicycle_game(2.0)
     assert g.bridge_is_trivial()
-    a = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=42, bridge=True, proposal=None)
-    b = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=42, bridge=False, compaction=False, proposal=None)
+    a = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=42, proposal=None, engine=sp.EngineOptions(bridge=True), time_step=False)
+    b = sp.solve(g, UNICYCLE_X0, samples=N_UNI, seed=42, proposal=None, engine=sp.EngineOptions(bridge=False, compaction=False),
+                 time_step=False)
     np.testing.assert_array_equal(a.u, b.u)
     assert (a.log_xi, a.exit_fraction, a.ess) == (b.log_xi, b.exit_fraction, b.ess)
 
@@ -407,7 +415,7 @@ def test_pursuit_evasion_v_is_u_over_rv2(pursuit_game):
     g = pursuit_game
     assert not g.bridge_is_trivial()
     assert g.lam == pytest.approx(0.4, rel=1e-9)
-    sol = sp.solve(g, PURSUIT_X0, samples=N_UNI, seed=51, proposal=None)
+    sol = sp.solve(g, PURSUIT_X0, samples=N_UNI, seed=51, proposal=None, time_step=False)
     np.testing.assert_allclose(sol.v, sol.u / 2.0, rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(sol.v_stderr, sol.u_stderr / 2.0, rtol=1e-5, atol=1e-8)
     # (with eta / lambda = 0.5 the policy is small, |u| ~ 0.3, against a stderr of 0.15 at 4000
@@ -419,8 +427,9 @@ def test_compaction_does_not_change_results(pursuit_game):
     """Dropping exited paths from the working set must not change a single number: the noise is a
     function of (key, path id, step) only.  (The Brownian bridge is active in this game.)  This is
     why the 1-D tests may use ``compaction=False``, which compiles several times faster."""
-    a = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, proposal=None)
-    b = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, compaction=False, proposal=None)
+    a = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, proposal=None, time_step=False)
+    b = sp.solve(pursuit_game, PURSUIT_X0, samples=N_UNI, seed=52, proposal=None, engine=sp.EngineOptions(compaction=False),
+                 time_step=False)
     for fa, fb in zip(_fields(a), _fields(b), strict=True):
         np.testing.assert_array_equal(fa, fb)
 
@@ -605,10 +614,10 @@ def _fields(s):
 
 def test_same_seed_same_result_different_seed_differs(unicycle_game, bm_game):
     for g, x, kw in [(unicycle_game(2.0), UNICYCLE_X0, dict(samples=N_UNI)),
-                     (bm_game, np.array([0.0]), dict(samples=N_XI, compaction=False))]:
-        a = sp.solve(g, x, seed=7, **kw, proposal=None)
-        b = sp.solve(g, x, seed=7, **kw, proposal=None)
-        c = sp.solve(g, x, seed=8, **kw, proposal=None)
+                     (bm_game, np.array([0.0]), dict(samples=N_XI, engine=sp.EngineOptions(compaction=False)))]:
+        a = sp.solve(g, x, seed=7, **kw, proposal=None, time_step=False)
+        b = sp.solve(g, x, seed=7, **kw, proposal=None, time_step=False)
+        c = sp.solve(g, x, seed=8, **kw, proposal=None, time_step=False)
         for fa, fb in zip(_fields(a), _fields(b), strict=True):
             np.testing.assert_array_equal(fa, fb)
         assert not np.array_equal(a.noise_mean, c.noise_mean)
@@ -619,17 +628,17 @@ def test_same_seed_same_result_different_seed_differs(unicycle_game, bm_game):
 # ------------------------------------------------------- (f) no recompile
 def test_later_times_states_and_seeds_do_not_recompile(unicycle_game):
     g = unicycle_game(2.0)
-    sp.solve(g, UNICYCLE_X0, t=0.0, samples=N_UNI, seed=0, proposal=None)
+    sp.solve(g, UNICYCLE_X0, t=0.0, samples=N_UNI, seed=0, proposal=None, time_step=False)
     before = trace_count()
     for t, x, seed in [(1.0, UNICYCLE_X0, 0), (5.0, UNICYCLE_X0, 1), (9.99, UNICYCLE_X0, 2),
                        (0.3, np.array([-0.05, -0.05, 0.1, 0.5]), 3)]:
-        sol = sp.solve(g, x, t=t, samples=N_UNI, seed=seed, proposal=None)
+        sol = sp.solve(g, x, t=t, samples=N_UNI, seed=seed, proposal=None, time_step=False)
         assert sol.t == pytest.approx(t)
         assert np.isfinite(sol.log_xi)
     assert trace_count() == before
     # a new game is a new program: that one compiles (the counter works)
     tiny = sp.Game(safe_set=HalfSpace([1.0], 1.0), G_u=[[1.0]], Sigma=[[1.0]], R_u=1.0, eta=1.0, T=1.0, dt=0.5)
-    sp.solve(tiny, [0.0], samples=8, compaction=False, proposal=None)
+    sp.solve(tiny, [0.0], samples=8, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     assert trace_count() > before  # the estimate's program, and the verdict's per-path check batch
 
 
@@ -637,7 +646,8 @@ def test_shrinking_horizon_raises_xi(bm_agent):
     # fewer remaining steps, fewer exits: the estimate follows the exact P(tau) at each t
     xs = []
     for t in (0.0, 0.5, 0.9, 0.99):
-        sol = sp.solve(bm_agent, [0.0], t=t, samples=N_XI, seed=61, compaction=False, proposal=None)
+        sol = sp.solve(bm_agent, [0.0], t=t, samples=N_XI, seed=61, proposal=None, engine=sp.EngineOptions(compaction=False),
+                       time_step=False)
         p = p_exit_halfline(B, SIG, T1 - t)
         assert abs(sol.exit_fraction - p) < K * binomial_se(max(p, 1e-12), N_XI) + 1 / N_XI
         xs.append(sol.xi)
@@ -652,13 +662,13 @@ def test_degenerate_weights_are_flagged_and_finite():
     g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], G_v=[[1.0]], R_v=4.0, Sigma=[[np.sqrt(0.75)]], R_u=1.0,
                 eta=1.0, T=1.0, dt=0.1, psi=lambda x: 200.0 + 1000.0 * x[0] ** 2)
     assert g.lam == pytest.approx(1.0, rel=1e-9)
-    few = sp.solve(g, [0.0], samples=64, seed=71, proposal=None)
+    few = sp.solve(g, [0.0], samples=64, seed=71, proposal=None, time_step=False)
     assert few.ess < DEGENERATE_ESS
     assert few.degenerate
     assert any("effective sample size" in w for w in few.warnings)
     for v in (*_fields(few), few.value_stderr, few.v_stderr):
         assert np.all(np.isfinite(v)), v
-    many = sp.solve(g, [0.0], samples=8192, seed=71, compaction=False, proposal=None)
+    many = sp.solve(g, [0.0], samples=8192, seed=71, proposal=None, engine=sp.EngineOptions(compaction=False), time_step=False)
     assert not many.degenerate and not any("effective sample size" in w for w in many.warnings)
     assert many.ess > 100
     # exact: log xi = -200 - 0.5 log(1 + 2000 * sigma^2 * tau) with sigma^2 tau = 0.75
@@ -685,15 +695,15 @@ def test_degenerate_weights_are_flagged_and_finite():
 )
 def test_bad_state_or_time_raises(coarse_bm, x, t, match):
     with pytest.raises(ValueError, match=match):
-        sp.solve(coarse_bm, x, t=t, samples=16, proposal=None)
+        sp.solve(coarse_bm, x, t=t, samples=16, proposal=None, time_step=False)
 
 
 def test_times_between_grid_points_are_estimated_there(coarse_bm):
     """A time between grid points is no error: the paths start there (on the grid shifted to it, the last
     step shortened to end at T), so the estimate differs from both neighbouring grid points' and sits
     between them (ξ falls as the remaining time grows)."""
-    mid = sp.solve(coarse_bm, [0.0], t=0.55, samples=4000, seed=2)
-    lo, hi = (sp.solve(coarse_bm, [0.0], t=t, samples=4000, seed=2) for t in (0.5, 0.6))
+    mid = sp.solve(coarse_bm, [0.0], t=0.55, samples=4000, seed=2, time_step=False)
+    lo, hi = (sp.solve(coarse_bm, [0.0], t=t, samples=4000, seed=2, time_step=False) for t in (0.5, 0.6))
     assert mid.t == pytest.approx(0.55) and lo.xi < mid.xi < hi.xi
     assert sp._estimate.inputs.time_index(coarse_bm, 0.5) == 5
     with pytest.raises(ValueError, match="not on the time grid"):
@@ -702,7 +712,7 @@ def test_times_between_grid_points_are_estimated_there(coarse_bm):
 
 def test_too_few_samples_raise(coarse_bm):
     with pytest.raises(ValueError, match="at least 2"):
-        sp.solve(coarse_bm, [0.0], samples=1, proposal=None)
+        sp.solve(coarse_bm, [0.0], samples=1, proposal=None, time_step=False)
 
 
 @pytest.mark.parametrize(
@@ -715,4 +725,4 @@ def test_too_few_samples_raise(coarse_bm):
 def test_blow_up_during_rollout_raises_floating_point_error(kw):
     g = sp.Game(safe_set=Everywhere(), G_u=[[1.0]], Sigma=[[0.1]], R_u=1.0, eta=1.0, T=1.0, dt=0.1, **kw)
     with pytest.raises(FloatingPointError, match="non-finite"):
-        sp.solve(g, [1.0], samples=64, proposal=None)
+        sp.solve(g, [1.0], samples=64, proposal=None, time_step=False)

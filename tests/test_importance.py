@@ -99,8 +99,8 @@ def test_open_loop_indexing(pe):
 # ----------------------------------------------------------- exactness, zero
 def test_zero_proposal_reproduces_plain(pe):
     x0 = np.array(START["pursuit_evasion"])
-    a = sp.solve(pe, x0, samples=10_000, seed=3, proposal=None)
-    b = sp.solve(pe, x0, samples=10_000, seed=3, proposal=OpenLoop(np.zeros((pe.steps, pe.k))))
+    a = sp.solve(pe, x0, samples=10_000, seed=3, proposal=None, time_step=False)
+    b = sp.solve(pe, x0, samples=10_000, seed=3, proposal=OpenLoop(np.zeros((pe.steps, pe.k))), time_step=False)
     for name in ("log_xi", "value", "ess", "exit_fraction"):
         np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=1e-6, atol=1e-9, err_msg=name)
     for name in ("u", "v", "u_stderr", "v_stderr", "noise_mean"):
@@ -123,7 +123,7 @@ def test_first_step_drift_gaussian(gauss):
     props = {"optimal": OpenLoop(a_star), "half": OpenLoop(a_star / 2), "reversed": OpenLoop(-a_star),
              "kick": OpenLoop(kick), "feedback": fb, "plain": None}
     for i, (name, prop) in enumerate(props.items()):
-        sol = sp.solve(gauss, x0, t, samples=GS, seed=10 + i, proposal=prop)
+        sol = sp.solve(gauss, x0, t, samples=GS, seed=10 + i, proposal=prop, time_step=False)
         ok, z = close(sol.log_xi, exact_lx, sol.xi_stderr / sol.xi, 0.0)
         if name == "optimal":  # zero-variance proposal for ξ: every weight is equal
             assert sol.ess == pytest.approx(GS, rel=1e-4)
@@ -155,8 +155,8 @@ def test_fixed_proposal_agrees_with_plain(case, request):
     x0 = np.array(START[start])
     prop = OpenLoop(alpha, min_ess=0)
     for s in seeds:
-        a = sp.solve(game, x0, samples=10_000, seed=100 + 2 * s, proposal=None)
-        b = sp.solve(game, x0, samples=10_000, seed=101 + 2 * s, proposal=prop)
+        a = sp.solve(game, x0, samples=10_000, seed=100 + 2 * s, proposal=None, time_step=False)
+        b = sp.solve(game, x0, samples=10_000, seed=101 + 2 * s, proposal=prop, time_step=False)
         assert b.ess < a.ess  # these proposals are poor ones
         for name, va, vb, sa, sb in [("xi", a.xi, b.xi, a.xi_stderr, b.xi_stderr),
                                      ("J", a.value, b.value, a.value_stderr, b.value_stderr),
@@ -169,12 +169,12 @@ def test_fixed_proposal_agrees_with_plain(case, request):
 # ------------------------------------------------------------- degeneracy
 def test_degenerate_proposal_falls_back(pe):
     x0 = np.array(START["pursuit_evasion"])
-    plain = sp.solve(pe, x0, samples=10_000, seed=5, proposal=None)
+    plain = sp.solve(pe, x0, samples=10_000, seed=5, proposal=None, time_step=False)
     bad = np.array([-50.0, -50.0])  # straight into the capture disc (ESS 2.1 of 1e4 at this seed)
-    sol = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad))
+    sol = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad), time_step=False)
     assert "fell back to the plain estimator" in sol.warnings[0]
     assert sol.u.tolist() == plain.u.tolist() and sol.ess == plain.ess
-    raw = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad, fallback=False))
+    raw = sp.solve(pe, x0, samples=10_000, seed=5, proposal=OpenLoop(bad, fallback=False), time_step=False)
     assert raw.ess < 10 and "degenerated" in raw.warnings[0] and "fallback=False" in raw.warnings[0]
 
 
@@ -209,8 +209,8 @@ def test_warm_start_update_finds_gaussian_optimum(gauss):
     # the updated proposal is close to zero-variance for ξ (measured: ESS 1942-1971 of 2000 with
     # the default smoothing, 1515-1669 without; plain 1373-1396)
     for r in range(R):
-        sol = sp.solve(gauss, x[r], samples=GS, seed=7 + r, proposal=state.proposal(r))
-        plain = sp.solve(gauss, x[r], samples=GS, seed=7 + r, proposal=None)
+        sol = sp.solve(gauss, x[r], samples=GS, seed=7 + r, proposal=state.proposal(r), time_step=False)
+        plain = sp.solve(gauss, x[r], samples=GS, seed=7 + r, proposal=None, time_step=False)
         assert sol.ess > 0.95 * GS and plain.ess < 0.75 * GS, (sol.ess, plain.ess)
         ok, z = close(sol.log_xi, gauss_log_xi(gauss, x[r], 0.0), sol.xi_stderr / sol.xi, 0.0)
         assert ok, z
@@ -288,9 +288,9 @@ def test_defensive_mixture_agrees_with_plain(case, request):
     game = request.getfixturevalue(gname)
     x0 = np.array(START[start])
     rho = 0.3
-    a = sp.solve(game, x0, samples=10_000, seed=140, proposal=None)
-    b = sp.solve(game, x0, samples=10_000, seed=141, proposal=OpenLoop(alpha, min_ess=0, defensive=rho))
-    poor = sp.solve(game, x0, samples=10_000, seed=141, proposal=OpenLoop(alpha, min_ess=0))
+    a = sp.solve(game, x0, samples=10_000, seed=140, proposal=None, time_step=False)
+    b = sp.solve(game, x0, samples=10_000, seed=141, proposal=OpenLoop(alpha, min_ess=0, defensive=rho), time_step=False)
+    poor = sp.solve(game, x0, samples=10_000, seed=141, proposal=OpenLoop(alpha, min_ess=0), time_step=False)
     assert b.ess > poor.ess  # the plain share rescues part of the sample
     for name, va, vb, sa, sb in [("xi", a.xi, b.xi, a.xi_stderr, b.xi_stderr),
                                  ("J", a.value, b.value, a.value_stderr, b.value_stderr),
@@ -312,7 +312,7 @@ def test_defensive_mixture_gaussian_and_update(gauss):
     discount the plain share's missing drift: the weighted mean increment is c̄α + inc)."""
     x0, t = np.array([0.1, -0.2]), 0.2
     a_star = np.array([-C * SIG / gauss.lam, 0.0])
-    sol = sp.solve(gauss, x0, t, samples=GS, seed=31, proposal=OpenLoop(a_star, defensive=0.25))
+    sol = sp.solve(gauss, x0, t, samples=GS, seed=31, proposal=OpenLoop(a_star, defensive=0.25), time_step=False)
     ok, z = close(sol.log_xi, gauss_log_xi(gauss, x0, t), sol.xi_stderr / sol.xi, 0.0)
     assert ok, z
     ok, z = close(sol.u, [-C, 0.0], sol.u_stderr, 0.0)
@@ -320,7 +320,7 @@ def test_defensive_mixture_gaussian_and_update(gauss):
     # a large first-step drift: only the proposal-drawn paths' first increment contains α⁰√Δ
     kick = np.zeros((gauss.steps, 2))
     kick[20] = [5.0, -5.0]
-    sol = sp.solve(gauss, x0, t, samples=GS, seed=32, proposal=OpenLoop(kick, defensive=0.25))
+    sol = sp.solve(gauss, x0, t, samples=GS, seed=32, proposal=OpenLoop(kick, defensive=0.25), time_step=False)
     ok, z = close(sol.u, [-C, 0.0], sol.u_stderr, 0.0)
     assert ok, (sol.u, sol.u_stderr, z)
     R = GR

@@ -137,7 +137,7 @@ def test_failure_probability_and_noise_mean_against_path_integral(default_game, 
     infinite-sample limit; measured −1.173 ± 0.015 against −1.154 at x = 0.95), and u* + v* = σ m/√Δ
     (SPEC §3: u* = γ²/(γ²−1)·σm/√Δ, v* = −1/(γ²−1)·σm/√Δ)."""
     g = default_game
-    sol = sp.solve(g, [x], t, samples=40_000, seed=3, dtype="float64")
+    sol = sp.solve(g, [x], t, samples=40_000, seed=3, engine=sp.EngineOptions(dtype="float64"), time_step=False)
     p_star = float(interval_failure_probability(g, x, t))
     assert abs(sol.failure_probability - p_star) <= 4 * sol.failure_probability_stderr, (sol.failure_probability,
                                                                                            p_star)

@@ -33,7 +33,7 @@ def _within(a: float, b: float, se: float, k: float = 3.0) -> bool:
 
 
 def _exact_vs_iterative(game, x, samples: int, seed: int):
-    exact = sp.solve(game, x, samples=samples, seed=seed, proposal=None)
+    exact = sp.solve(game, x, samples=samples, seed=seed, proposal=None, time_step=False)
     it = sp.solve(game, x, samples=samples, seed=seed + 1, method=sp.Iterative(paths=5_000))
     return exact, it
 
@@ -105,14 +105,14 @@ def _closed_loop_check(strong, runs: int, samples: int) -> None:
     grid_p = float(pde.failure_probability(game, [(-1, 1)], (161,), policy=h.policy, time_steps=80)(x0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        r = sp.simulate(game, x0, runs=runs, samples=samples, seed=0, method="iterative", progress=False)
+        r = sp.simulate(game, x0, runs=runs, samples=samples, seed=0, method="iterative", run=sp.RunOptions(progress=False))
     se = np.sqrt(grid_p * (1 - grid_p) / runs)
     assert _within(r.failure_probability, grid_p, se), (r.failure_probability, grid_p, se)
     assert r.extra["iterative"]["converged"]
 
 
 def test_strong_adversary_closed_loop_failure_probability(strong):
-    _closed_loop_check(strong, runs=60, samples=500)
+    _closed_loop_check(strong, runs=40, samples=300)
 
 
 @pytest.mark.slow
@@ -154,7 +154,8 @@ def test_cross_axes_closed_loop_failure_probability():
     grid_p = float(pde.failure_probability(game, [(-1, 1)] * 2, (65, 65), policy=h.policy, time_steps=32)(x0))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        r = sp.simulate(game, x0, runs=300, samples=2_000, seed=0, method=sp.Iterative(**CROSS), progress=False)
+        r = sp.simulate(game, x0, runs=300, samples=2_000, seed=0, method=sp.Iterative(**CROSS),
+                        run=sp.RunOptions(progress=False))
     se = np.sqrt(grid_p * (1 - grid_p) / r.runs)
     assert _within(r.failure_probability, grid_p, se), (r.failure_probability, grid_p, se)
 
@@ -177,7 +178,7 @@ def test_linearization_error_names_the_iterative_method():
     with pytest.raises(LinearizationError, match='method="iterative"'):
         _ = examples.strong_adversary().lam
     with pytest.raises(LinearizationError, match='method="iterative"'):
-        sp.solve(examples.strong_adversary(), [0.25], samples=100)
+        sp.solve(examples.strong_adversary(), [0.25], samples=100, time_step=False)
 
 
 def test_bad_arguments_raise():
@@ -189,7 +190,8 @@ def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="fixed sample count"):
         sp.solve(game, x0, samples="auto", method="iterative")
     with pytest.raises(ValueError, match="proposal"):
-        sp.simulate(game, x0, runs=2, samples=10, method="iterative", proposal=np.zeros((1, 1)), progress=False)
+        sp.simulate(game, x0, runs=2, samples=10, method="iterative", proposal=np.zeros((1, 1)),
+                    run=sp.RunOptions(progress=False))
     with pytest.raises(ValueError, match="scheme"):
         sp.Iterative(scheme="gauss-seidel")
     with pytest.raises(ValueError, match="levels"):

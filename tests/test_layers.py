@@ -187,8 +187,9 @@ def test_public_entry_points():
     assert callable(sp.risk.calibrate_eta)
     assert sp.EngineOptions is sp.EngineOptions
     assert sp.experiments is not None
-    assert sp.PAPER_OPTIONS == sp.EngineOptions(bridge=False) and sp.DEFAULT_OPTIONS == sp.EngineOptions()
-    assert sp.solve is sp._api.solve and callable(sp._estimate.plain.solve)
+    assert sp.PAPER_OPTIONS == sp.EngineOptions(bridge=False, scheme="euler")
+    assert sp.DEFAULT_OPTIONS == sp.EngineOptions()
+    assert sp.solve.__wrapped__ is sp._api.solve.__wrapped__
 
 
 def test_stream_salts_keep_their_values():
@@ -218,3 +219,31 @@ def test_allow_lists_are_not_stale():
     local = {(module, function) for module in MODULES for _, function, _ in _imports(module) if function is not None}
     stale = sorted((ALLOWED_LOCAL | TO_BE_REMOVED) - local)
     assert not stale, f"allow-list entries without a function-local import (remove them): {stale}"
+
+
+def test_layers_only_look_down():
+    """Every import goes to the importer's own layer or a lower one (the order is
+    :data:`saddlepath._layers.LAYERS`, written there once)."""
+    from saddlepath._layers import LAYERS, layer_of
+
+    up = []
+    for module, targets in _graph().items():
+        for target in targets:
+            if layer_of(target) > layer_of(module):
+                up.append(f"{module} ({LAYERS[layer_of(module)][0]}) imports {target} ({LAYERS[layer_of(target)][0]})")
+    assert not up, "imports that reach up:\n" + "\n".join(sorted(up))
+
+
+def test_every_module_has_a_layer():
+    from saddlepath._layers import layer_of
+
+    for module in MODULES:
+        layer_of(module)  # a KeyError names a module outside every layer
+
+
+def test_layer_check_catches_a_planted_edge():
+    from saddlepath._layers import layer_of
+
+    assert layer_of("saddlepath._engine.rollout") < layer_of("saddlepath._closed_loop.simulate")
+    assert layer_of("saddlepath.pde.solver") > layer_of("saddlepath.game")
+    assert layer_of("saddlepath.examples.interval") > layer_of("saddlepath.pde.sampled_data")

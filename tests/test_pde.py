@@ -364,7 +364,8 @@ def pe_mc(pe):
     game, _, _ = pe
     out = {}
     for bridge in (True, False):
-        out[bridge] = [sp.solve(game, x, 0.0, samples=40_000, seed=11, bridge=bridge, proposal=None) for x in PE_STATES]
+        out[bridge] = [sp.solve(game, x, 0.0, samples=40_000, seed=11, proposal=None,
+                                engine=sp.EngineOptions(bridge=bridge), time_step=False) for x in PE_STATES]
     return out
 
 
@@ -418,7 +419,7 @@ def test_pe_closed_loop_failure_probability_matches_pde():
     P_coarse = pde.failure_probability(game, b, (81, 81)).probability(x0)
     P_none = pde.failure_probability(game, b, (161, 161), policy="none").probability(x0)
     t = time.perf_counter()
-    ro = simulate(game, x0, proposal=False, runs=400, samples=1000, seed=0, progress=False)
+    ro = simulate(game, x0, proposal=None, runs=400, samples=1000, seed=0, run=sp.RunOptions(progress=False))
     lo, hi = ro.ci
     err = abs(P - P_coarse)
     assert lo - err <= P <= hi + err, (ro.failure_probability, ro.ci, P, time.perf_counter() - t)

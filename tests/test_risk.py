@@ -47,7 +47,7 @@ def p_star(eta, lam, p0):
 @pytest.mark.parametrize("eta", [0.05, 0.5, 2.0])
 def test_failure_probability_closed_form(eta):
     g = halfline(eta)
-    sol = sp.solve(g, [0.0], samples=40_000, seed=7, proposal=None)
+    sol = sp.solve(g, [0.0], samples=40_000, seed=7, proposal=None, time_step=False)
     exact = p_star(eta, g.lam, p0_halfline())
     assert sol.failure_probability_stderr > 0
     assert abs(sol.failure_probability - exact) < K * sol.failure_probability_stderr, (sol.failure_probability, exact)
@@ -60,8 +60,9 @@ def test_failure_probability_is_minus_lambda_dlogxi_deta(pursuit_game):
     ``log ξ`` (``δ``, a few ulps of the log-sum-exp) amplified by ``λ/h``."""
     g, h = pursuit_game, 0.02
     lam = g.lam
-    sol = sp.solve(g, PURSUIT_X0, samples=20_000, seed=3, proposal=None)
-    hi, lo = (sp.solve(g.replace(eta=g.eta + s), PURSUIT_X0, samples=20_000, seed=3, proposal=None) for s in (h, -h))
+    sol = sp.solve(g, PURSUIT_X0, samples=20_000, seed=3, proposal=None, time_step=False)
+    hi, lo = (sp.solve(g.replace(eta=g.eta + s), PURSUIT_X0, samples=20_000, seed=3, proposal=None, time_step=False)
+              for s in (h, -h))
     fd = -lam * (hi.log_xi - lo.log_xi) / (2 * h)
     delta = 16 * np.finfo(np.float32).eps * max(1.0, abs(sol.log_xi))
     tol = h ** 2 / 6 / (6 * np.sqrt(3)) / lam ** 2 + lam * delta / h
@@ -136,7 +137,7 @@ def test_game_replace_eta_updates_the_recorded_params(pursuit_game):
 
 
 def test_solution_reports_failure_probability(pursuit_game):
-    sol = sp.solve(pursuit_game, PURSUIT_X0, samples=2000, seed=0, proposal=None)
+    sol = sp.solve(pursuit_game, PURSUIT_X0, samples=2000, seed=0, proposal=None, time_step=False)
     assert "P*_fail" in str(sol)
     d = sol.to_dict()
     assert d["failure_probability"] == sol.failure_probability
@@ -165,7 +166,7 @@ def test_pursuit_evasion_failure_probability_against_the_pde(pursuit_game):
     half its correction (the h = 0.01 / 0.02 pair extrapolates to 0.2425, against 0.2426)."""
     fine, coarse = saddle_failure_pair(pursuit_game, PURSUIT_X0, h=0.02)
     ref, ref_err = 2 * fine - coarse, 0.5 * abs(fine - coarse)
-    sol = sp.solve(pursuit_game, PURSUIT_X0, samples=200_000, seed=11, proposal=None)
+    sol = sp.solve(pursuit_game, PURSUIT_X0, samples=200_000, seed=11, proposal=None, time_step=False)
     err = np.hypot(sol.failure_probability_stderr, ref_err)
     assert abs(sol.failure_probability - ref) < 3 * err, (sol.failure_probability, ref, err)
 

@@ -278,3 +278,17 @@ def test_unicycle_signed_distance_gradient(unicycle_set):
                  ((0.0, -0.45), (0.0, 1.0))]:  # outer wall y = -0.5
         gx = np.asarray(jax.grad(unicycle_set.signed_distance)(jnp.asarray([p[0], p[1], 0.0, 0.0], jnp.float32)))
         np.testing.assert_allclose(gx, [n[0], n[1], 0.0, 0.0], atol=1e-6)
+
+
+def test_the_room_of_your_own_game_plays():
+    """The fast counterpart of docs/your-own-game.md's room block (a ``slow-test`` block: its default solve
+    plans a proposal around the pillar): the same game, its λ and membership, and a plain solve whose
+    paths exit through the pillar as well as the walls."""
+    room = Box([-1.0, -1.0], [1.0, 1.0]) - Ball([0.4, 0.0], 0.2)
+    game = sp.Game(f=lambda x, t: -0.5 * x, G_u=np.eye(2), G_v=np.eye(2), Sigma=0.4 * np.eye(2), R_u=np.eye(2),
+                   R_v=3.0 * np.eye(2), V=lambda x, t: jnp.sum(x ** 2), safe_set=room, eta=2.0, T=1.0, dt=0.02)
+    assert game.lam == pytest.approx(0.16 * 1.5, rel=1e-6)  # Σ Σᵀ = λ (R_u⁻¹ − R_v⁻¹) = λ (1 − 1/3)
+    assert room.contains([0.0, 0.0]) and not room.contains([0.4, 0.1])
+    sol = sp.solve(game, [0.1, 0.0], samples=500, seed=1, proposal=None, time_step=False)
+    assert sol.u.shape == (2,) and np.all(np.isfinite(sol.u)) and 0 < sol.exit_fraction < 1
+    assert sol.u[0] < -3 * sol.u_stderr[0]  # pushed away from the pillar, to the left of the start

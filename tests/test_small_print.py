@@ -53,17 +53,18 @@ def test_bad_seeds_are_refused(seed):
 
 
 def test_solve_seeds_2_32_apart_differ(short_pe):
-    sols = [sp.solve(short_pe, PURSUIT_X0, samples=SAMPLES, seed=s, proposal=None) for s in (5, 5 + 2**32, 5 + 2**64)]
+    sols = [sp.solve(short_pe, PURSUIT_X0, samples=SAMPLES, seed=s, proposal=None, time_step=False)
+            for s in (5, 5 + 2**32, 5 + 2**64)]
     xis = [s.xi for s in sols]
     assert len(set(xis)) == 3, xis  # before issue 19 the three were bit-identical
-    assert sp.solve(short_pe, PURSUIT_X0, samples=SAMPLES, seed=np.int64(5), proposal=None).xi == xis[0]
+    assert sp.solve(short_pe, PURSUIT_X0, samples=SAMPLES, seed=np.int64(5), proposal=None, time_step=False).xi == xis[0]
     for seed in (-1, True):
         with pytest.raises(ValueError, match="seed"):
-            sp.solve(short_pe, PURSUIT_X0, samples=SAMPLES, seed=seed, proposal=None)
+            sp.solve(short_pe, PURSUIT_X0, samples=SAMPLES, seed=seed, proposal=None, time_step=False)
 
 
 def test_simulate_seeds_2_32_apart_differ(short_pe):
-    kw = dict(runs=2, samples=SAMPLES, progress=False)
+    kw = dict(runs=2, samples=SAMPLES, run=sp.RunOptions(progress=False))
     a = sp.simulate(short_pe, PURSUIT_X0, seed=5, **kw)
     b = sp.simulate(short_pe, PURSUIT_X0, seed=5 + 2**32, **kw)
     assert not np.array_equal(a.trajectories, b.trajectories)  # identical before issue 19
@@ -97,15 +98,15 @@ def test_check_count():
 def test_solve_refuses_non_integral_samples(short_pe):
     for bad in (2.5, 256.5, True):
         with pytest.raises(ValueError, match="samples must be an integer"):
-            sp.solve(short_pe, PURSUIT_X0, samples=bad, proposal=None)
-    assert sp.solve(short_pe, PURSUIT_X0, samples=np.int32(SAMPLES), proposal=None).samples == SAMPLES
+            sp.solve(short_pe, PURSUIT_X0, samples=bad, proposal=None, time_step=False)
+    assert sp.solve(short_pe, PURSUIT_X0, samples=np.int32(SAMPLES), proposal=None, time_step=False).samples == SAMPLES
 
 
 def test_simulate_refuses_non_integral_counts(short_pe):
-    for kw in (dict(runs=1.5), dict(runs=True), dict(samples=64.5), dict(samples=False), dict(batch=1.5),
-               dict(batch=True)):
-        args = dict(runs=2, samples=SAMPLES, progress=False) | kw
-        name = next(iter(kw))
+    for kw in (dict(runs=1.5), dict(runs=True), dict(samples=64.5), dict(samples=False),
+               dict(run=sp.RunOptions(batch=1.5, progress=False)), dict(run=sp.RunOptions(batch=True, progress=False))):
+        args = dict(runs=2, samples=SAMPLES, run=sp.RunOptions(progress=False)) | kw
+        name = next(iter(kw)) if "run" not in kw else "batch"
         with pytest.raises(ValueError, match=f"{name} must be an integer"):
             sp.simulate(short_pe, PURSUIT_X0, **args)
 

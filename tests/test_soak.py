@@ -37,9 +37,9 @@ def test_500_solves_and_simulates_keep_memory_bounded():
     rss, maps = [], []
     for rep in range(5):
         for i, game in enumerate(games):
-            sol = sp.solve(game, x0, samples=1000, seed=rep * 100 + i, proposal=None)
+            sol = sp.solve(game, x0, samples=1000, seed=rep * 100 + i, proposal=None, time_step=False)
             assert np.isfinite(sol.log_xi)
-            ro = sp.simulate(game, x0, runs=2, samples=100, seed=rep, proposal=None, progress=False)
+            ro = sp.simulate(game, x0, runs=2, samples=100, seed=rep, proposal=None, run=sp.RunOptions(progress=False))
             assert ro.runs == 2
         rss.append(_rss_mb())
         maps.append(_maps())

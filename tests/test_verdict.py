@@ -131,7 +131,7 @@ def test_plain_batch_that_misses_the_mass_is_flagged():
     game = drifted(ETA)
     assert p_star(game) == pytest.approx(0.3)
     with pytest.warns(RuntimeWarning, match=r"unreliable estimate.*every one of the 10000 paths exits.*What to do"):
-        sol = sp.solve(game, [0.0], samples=10_000, seed=3, proposal=None)
+        sol = sp.solve(game, [0.0], samples=10_000, seed=3, proposal=None, time_step=False)
     assert sol.exit_fraction == 1.0 and sol.failure_probability == pytest.approx(1.0, abs=1e-6)
     assert sol.failure_probability_stderr < 1e-6  # zero up to float32 rounding
     assert sol.reliable is False and "outcomes" in sol.diagnostics["failed"]
@@ -148,7 +148,7 @@ def test_pursuit_evasion_start_is_reliable_and_agrees_with_the_pde(pursuit_game)
     its error)."""
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        sol = sp.solve(pursuit_game, PURSUIT_X0, samples=10_000, seed=3)
+        sol = sp.solve(pursuit_game, PURSUIT_X0, samples=10_000, seed=3, time_step=False)
     assert sol.reliable is True and sol.importance["method"] == "plain"
     assert sol.diagnostics["tail"]["pareto_k"] == -np.inf and sol.diagnostics["agreement"]["counted"] >= 1
     assert "verdict: reliable (Pareto k̂ = -inf" in str(sol) and "UNRELIABLE" not in str(sol)
@@ -178,18 +178,26 @@ def test_check_root_refuses_an_unreliable_root():
     heavy = _curve(0.9 * np.log(rng.pareto(1 / 0.9, 4000) + 1.0), exited)  # log of GPD(k = 0.9) draws
     flat = _curve(np.where(exited > 0, -0.5, 0.0), exited)
     p, se, _ = flat.at(0.2)
-    fine = types.SimpleNamespace(reliable=True, failure_probability=p, failure_probability_stderr=se, warnings=[])
+    fine = types.SimpleNamespace(reliable=True, failure_probability=p, failure_probability_stderr=se, warnings=[],
+                                 diagnostics={"failed": []})
     with pytest.raises(ValueError, match=r"heavy-tailed \(Pareto k̂ = 0\.[89]\d above 0\.70"):
         check_root(heavy, 0.2, 0.1, fine)
     bad = types.SimpleNamespace(reliable=False, failure_probability=p, failure_probability_stderr=se,
-                                warnings=["unreliable estimate: not cross-checked: (…)"])
+                                warnings=["unreliable estimate: not cross-checked: (…)"],
+                                diagnostics={"failed": ["cross_check"]})
     with pytest.raises(ValueError, match=r"confirming solve at η fails its verdict \(not cross-checked"):
         check_root(flat, 0.2, 0.1, bad)
     off = types.SimpleNamespace(reliable=True, failure_probability=p + 4 * np.hypot(se, se),
-                                failure_probability_stderr=se, warnings=[])
+                                failure_probability_stderr=se, warnings=[], diagnostics={"failed": []})
     with pytest.raises(ValueError, match=r"differ by 4\.0 combined standard errors"):
         check_root(flat, 0.2, 0.1, off)
     check_root(flat, 0.2, 0.1, fine)  # accepted
+    said = ": the time step's error ≈ +0.1 exceeds the Monte Carlo standard error 0.01"
+    steps = {"failed": ["time_step"], "time_step": {"messages": ["u*" + said]}}
+    check_root(flat, 0.2, 0.1, types.SimpleNamespace(**{**vars(fine), "diagnostics": steps}))  # u* alone: accepted
+    steps = {"failed": ["time_step"], "time_step": {"messages": ["P*_fail" + said]}}
+    with pytest.raises(ValueError, match=r"fails its verdict \(P\*_fail: the time step"):
+        check_root(flat, 0.2, 0.1, types.SimpleNamespace(**{**vars(fine), "diagnostics": steps}))
 
 
 def test_calibrate_eta_accepts_a_reliable_root(pursuit_game):
@@ -209,20 +217,28 @@ def test_samples_auto_stops_when_reliable_or_when_the_budget_is_spent(pursuit_ga
     """``samples="auto"``: on pursuit–evasion the first round is reliable (one batch); a tolerance on u*'s
     standard error below one batch's draws more batches, each shrinking it like 1/√batches, and a
     budget too small for the next round stops with "budget spent"."""
-    first = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3)
+    first = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3, time_step=False)
     assert first.reliable and first.diagnostics["samples_auto"]["stopped"] == "reliable"
     assert first.samples == 10_000
     se1 = float(np.max(first.u_stderr))
     tol = se1 / 1.9  # needs about 4 batches
-    more = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3, tolerance=tol)
+    more = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3, tolerance=tol, time_step=False)
     info = more.diagnostics["samples_auto"]
     assert info["stopped"] == "reliable, u* standard error within tolerance" and float(np.max(more.u_stderr)) <= tol
     assert 3 <= info["batches"] <= 6 and more.samples == 10_000 * info["batches"]
-    short = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3, tolerance=tol, max_samples=45_000)
+    short = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3, tolerance=tol, max_samples=45_000, time_step=False)
     assert short.diagnostics["samples_auto"]["stopped"] == "budget spent"
     assert any("budget of 45000 paths is spent" in w for w in short.warnings)
     with pytest.raises(ValueError, match="apply to samples='auto'"):
-        sp.solve(pursuit_game, PURSUIT_X0, samples=1000, max_samples=10)
+        sp.solve(pursuit_game, PURSUIT_X0, samples=1000, max_samples=10, time_step=False)
+    # p_tolerance: the same rounds until P*_fail's standard error is within it (issue 36)
+    p_tol = first.failure_probability_stderr / 1.9
+    by_p = sp.solve(pursuit_game, PURSUIT_X0, samples="auto", seed=3, p_tolerance=p_tol, time_step=False)
+    info = by_p.diagnostics["samples_auto"]
+    assert info["stopped"] == "reliable, P*_fail standard error within p_tolerance"
+    assert by_p.failure_probability_stderr <= p_tol and 3 <= info["batches"] <= 6
+    with pytest.raises(ValueError, match="p_tolerance must be a positive number"):
+        sp.solve(pursuit_game, PURSUIT_X0, samples="auto", p_tolerance=-1.0)
 
 
 @pytest.mark.slow
@@ -230,7 +246,7 @@ def test_auto_finds_the_mass_plain_missed():
     """On the drifted half-line the default solve plans (the plain pilot sees no survivor), finds the
     survivors' weight and estimates P*_fail = 0.3 within 4 of its standard errors."""
     game = drifted(ETA)
-    sol = sp.solve(game, [0.0], samples=10_000, seed=2)
+    sol = sp.solve(game, [0.0], samples=10_000, seed=2, time_step=False)
     assert sol.importance["method"] == "tracking", sol.importance
     assert abs(sol.failure_probability - p_star(game)) < 4 * sol.failure_probability_stderr or not sol.reliable
     assert sol.reliable, sol.warnings

@@ -68,6 +68,10 @@ def _configure_host_devices() -> None:
 
 _configure_host_devices()
 
+from . import _disk_cache  # noqa: E402
+
+_disk_cache.configure()  # JAX's persistent compilation cache, before anything compiles
+
 # the public surface: what is named here (and the public subpackages) is the API
 from . import examples as examples  # noqa: E402
 from . import fastmath as fastmath  # noqa: E402
@@ -82,19 +86,23 @@ from ._closed_loop.controller import AdaptiveDecisions as AdaptiveDecisions  # n
 from ._closed_loop.controller import Controller as Controller  # noqa: E402
 from ._closed_loop.controller import Decision as Decision  # noqa: E402
 from ._closed_loop.rollouts import Rollouts as Rollouts  # noqa: E402
+from ._closed_loop.run_options import RunOptions as RunOptions  # noqa: E402
 from ._closed_loop.samplers import Sampler as Sampler  # noqa: E402
+from ._closed_loop.samplers import SamplerState as SamplerState  # noqa: E402
 from ._closed_loop.simulate import simulate as simulate  # noqa: E402
 from ._engine.options import EngineOptions as EngineOptions  # noqa: E402
 from ._estimate.estimates import Estimates as Estimates  # noqa: E402
 from ._estimate.plain import DEFAULT_OPTIONS as DEFAULT_OPTIONS  # noqa: E402
 from ._estimate.plain import PAPER_OPTIONS as PAPER_OPTIONS  # noqa: E402
 from ._estimate.solution import Solution as Solution  # noqa: E402
+from ._iterative import sampler as _iterative_sampler  # noqa: E402, F401  (registers simulate(method="iterative"))
 from ._iterative.iteration import Iterative as Iterative  # noqa: E402
 from ._iterative.solve import IterativeSolution as IterativeSolution  # noqa: E402
 from ._planning.action import MinimumAction as MinimumAction  # noqa: E402
 from ._planning.action import minimum_action as minimum_action  # noqa: E402
 from ._planning.action import tracking_proposal as tracking_proposal  # noqa: E402
 from ._planning.auto import AutoImportance as AutoImportance  # noqa: E402
+from ._version import __version__ as __version__  # noqa: E402
 from .game import Game as Game  # noqa: E402
 from .game import GameParameters as GameParameters  # noqa: E402
 from .game import GameStructure as GameStructure  # noqa: E402
@@ -103,8 +111,6 @@ from .risk import Calibration as Calibration  # noqa: E402
 from .risk import EtaCurve as EtaCurve  # noqa: E402
 from .risk import calibrate_eta as calibrate_eta  # noqa: E402
 from .risk import failure_curve as failure_curve  # noqa: E402
-
-__version__ = "0.1.0"
 
 #: public subpackages that ``import saddlepath`` does not load itself; ``saddlepath.<name>`` imports
 #: them on first use (the grid solvers, the experiments, the command line, the demo, the figures)

@@ -21,7 +21,9 @@ from typing import Any
 
 import jax
 
-__all__ = ["LRU", "clear_caches", "cache_info"]
+from . import _disk_cache
+
+__all__ = ["LRU", "clear_caches", "cache_info", "jitted", "signed_distance_batch"]
 
 _REGISTRY: list[LRU] = []
 
@@ -71,6 +73,24 @@ class LRU:
             self._data.clear()
 
 
+#: small compiled helpers keyed by what they compile (a function object, a safe set's geometry)
+_HELPERS = LRU("compiled helpers", 64)
+
+
+def jitted(fn: Callable, key: Hashable | None = None, **jit_kwargs) -> Callable:
+    """``jax.jit(fn, **jit_kwargs)``, owned here: one per ``key`` (default: ``fn`` itself), bounded, cleared
+    by :func:`clear_caches`.  For the helpers outside a structure's kernels (the Pareto k̂ of host weights,
+    a batch of signed distances, a terminal cost)."""
+    key = (fn if key is None else key, tuple(sorted(jit_kwargs.items())))
+    return _HELPERS.get(key, lambda: jax.jit(fn, **jit_kwargs))
+
+
+def signed_distance_batch(safe_set) -> Callable:
+    """The safe set's signed distance of a batch of states ``(P, n) -> (P,)``, compiled once per geometry
+    (:meth:`saddlepath.sets.SafeSet.key`): the game's state sampler, the planner and the PDE grid share it."""
+    return jitted(jax.vmap(safe_set.signed_distance), key=("signed distance", safe_set.key()))
+
+
 def clear_caches() -> None:
     """Drop every compiled kernel saddlepath holds, and JAX's own caches (:func:`jax.clear_caches`).
 
@@ -81,7 +101,11 @@ def clear_caches() -> None:
     jax.clear_caches()
 
 
-def cache_info() -> dict[str, dict[str, int]]:
-    """Per cache: its size, bound, hits, misses (builds) and evictions."""
-    return {c.name: dict(size=len(c), maxsize=c.maxsize, hits=c.hits, misses=c.misses, evictions=c.evictions)
-            for c in _REGISTRY}
+def cache_info() -> dict[str, dict]:
+    """Per in-memory cache: its size, bound, hits, misses (builds) and evictions; and under
+    ``"persistent"`` the compilation cache on disk (:func:`saddlepath._disk_cache.info`: whether it is on,
+    its directory, entries and bytes)."""
+    info: dict[str, dict] = {c.name: dict(size=len(c), maxsize=c.maxsize, hits=c.hits, misses=c.misses,
+                                          evictions=c.evictions) for c in _REGISTRY}
+    info["persistent"] = _disk_cache.info()
+    return info

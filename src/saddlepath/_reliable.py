@@ -30,9 +30,12 @@ from ._engine import random as sprandom
 from ._engine.options import EngineOptions
 from ._estimate.plain import plain_batch
 from ._estimate.solution import Solution, solution_from, with_verdict
+from ._estimate.time_step import ORDER, paired_change, refined_game, refined_options, refined_time, time_step_advice
 from ._estimate.verdict import Batch, Verdict, judge, pool
-from ._planning.auto import AutoImportance, auto_proposal
+from ._planning.auto import auto_proposal
+from ._planning.choice import ProposalChoice
 from .game import Game
+from .importance.proposals import RefinedProposal, as_proposal
 from .importance.solve import proposal_batch, proposal_estimate
 
 __all__ = ["AUTO_BATCH", "DEFAULT_MAX_SAMPLES", "checked_solve"]
@@ -52,11 +55,12 @@ class _Arm:
     samples: int
     index: int
     batches: list = field(default_factory=list)
-    first_key: int | None = None  # the key of the first batch (drawn again with per-path weights where needed)
+    first_key: int | None = None  # the key of the first batch (the time-step check draws its paths again)
+    res: object = None  # the estimate's first batch (host Estimates with per-path noise: the time-step check's pair)
 
     def draw(self, game: Game, x, k0: int, opts: EngineOptions, key, tau: float = 0.0) -> Batch:
         if self.law is None:
-            res, est = plain_batch(game, x, k0, self.samples, opts, key, per_path=True, tau=tau)
+            res, est = plain_batch(game, x, k0, self.samples, opts, key, tau=tau)
         else:
             res, est = proposal_batch(game, x, k0, self.samples, opts, key, self.law, tau)
         batch = Batch.of(self.name, res, self.samples, est.lam, law=self.law)
@@ -78,7 +82,52 @@ def _estimate(game: Game, x, k0: int, samples: int, opts: EngineOptions, key, la
         sol, res, fell_back = proposal_estimate(game, x, k0, samples, opts, key, law, tau)
     arm = _Arm("plain" if fell_back else name, None if fell_back else law, samples, 0, first_key=key)
     arm.batches.append(Batch.of(arm.name, res, samples, float(game.lam), law=arm.law))
+    arm.res = res
     return sol, arm
+
+
+def _time_step(game: Game, x, k0: int, opts: EngineOptions, arm: _Arm, tau: float) -> dict:
+    """The estimate's first batch paired with the same paths on the grid of ``Δ/2``
+    (:mod:`saddlepath._estimate.time_step`): the change of every answer and its extrapolation."""
+    t_start = time.perf_counter()
+    fine, fine_opts = refined_game(game), refined_options(opts)
+    k0f, tauf = refined_time(game, k0, tau)
+    if arm.law is None:
+        res, _ = plain_batch(fine, x, k0f, arm.samples, fine_opts, arm.first_key, tau=tauf, pareto=False)
+    else:
+        law = RefinedProposal(as_proposal(arm.law), game, int(k0))
+        res, _ = proposal_batch(fine, x, k0f, arm.samples, fine_opts, arm.first_key, law, tauf, pareto=False)
+    check = paired_change(arm.res, res, float(game.lam))
+    return dict(dt=float(game.dt), fine_dt=float(fine.dt), order=ORDER, samples=arm.samples,
+                pairing="the estimate's first batch and the same paths (ids, key) at dt/2, each step's normal split "
+                        "by Lévy's midpoint construction; standard errors of the paths' paired contributions",
+                seconds=time.perf_counter() - t_start, **check)
+
+
+def _with_time_step(sol: Solution, check: dict, game: Game, extrapolate: bool) -> Solution:
+    """``sol`` with the time-step check in ``diagnostics["time_step"]``, flagged where its error exceeds a
+    Monte Carlo standard error; with ``extrapolate``, the Richardson-extrapolated answers."""
+    mc = dict(J=sol.value_stderr, u=sol.u_stderr, v=sol.v_stderr, p_fail=sol.failure_probability_stderr)
+    flagged, messages, dt_ok = time_step_advice(check, mc, float(game.dt), float(game.T - game.t0))
+    check.update(flagged=flagged, messages=messages, suggested_dt=dt_ok, extrapolated=bool(extrapolate))
+    sol.diagnostics["time_step"] = check
+    if extrapolate:
+        J, u, v, p = check["J"], check["u"], check["v"], check["p_fail"]
+        sol.value, sol.value_stderr = J["extrapolated"], max(J["extrapolated_stderr"], sol.value_stderr)
+        sol.log_xi = -sol.value / sol.lam
+        sol.xi, sol.xi_stderr = float(np.exp(sol.log_xi)), float(np.exp(sol.log_xi)) * sol.value_stderr / sol.lam
+        sol.u = np.asarray(u["extrapolated"], float).reshape(sol.u.shape)
+        sol.u_stderr = np.maximum(np.asarray(u["extrapolated_stderr"], float).reshape(sol.u.shape), sol.u_stderr)
+        sol.v = np.asarray(v["extrapolated"], float).reshape(sol.v.shape)
+        sol.v_stderr = np.maximum(np.asarray(v["extrapolated_stderr"], float).reshape(sol.v.shape), sol.v_stderr)
+        sol.failure_probability = p["extrapolated"]
+        sol.failure_probability_stderr = max(p["extrapolated_stderr"], sol.failure_probability_stderr)
+    elif flagged:
+        sol.reliable = False
+        sol.diagnostics["failed"] = [*sol.diagnostics.get("failed", []), "time_step"]
+        sol.warnings.append("time step: " + "; ".join(messages) + f" (dt = {game.dt:g}); dt = {dt_ok:.3g} would bring "
+                            "it within, or pass extrapolate=True for the Richardson-extrapolated answer")
+    return sol
 
 
 def _own_checks(game: Game, x, k0: int, samples: int, opts: EngineOptions, seed: int, law, tau: float
@@ -93,21 +142,19 @@ def _own_checks(game: Game, x, k0: int, samples: int, opts: EngineOptions, seed:
     return arms
 
 
-def _first(game: Game, x, k0: int, samples: int, opts: EngineOptions, seed: int, proposal, tau: float
+def _first(game: Game, x, k0: int, samples: int, opts: EngineOptions, seed: int, choice: ProposalChoice, tau: float
            ) -> tuple[Solution, _Arm, list[_Arm], dict | None]:
     """The estimate, its arm, its check arms and (auto) what auto chose."""
     key = sprandom.seed_key(seed, sprandom.Stream.SOLVE)
-    settings = proposal if isinstance(proposal, AutoImportance) else (
-        AutoImportance() if isinstance(proposal, str) and proposal == "auto" else None)
-    if settings is None:
-        name = "plain" if proposal is None else "proposal"
-        sol, arm = _estimate(game, x, k0, samples, opts, key, proposal, name, tau)
-        return sol, arm, _own_checks(game, x, k0, samples, opts, seed, proposal, tau), None
-    plan = auto_proposal(game, x, k0, opts=opts, seed=seed, settings=settings, tau=tau)
+    if choice.kind != "auto":
+        law = choice.value  # None: plain; else the fixed proposal
+        name = "plain" if law is None else "proposal"
+        sol, arm = _estimate(game, x, k0, samples, opts, key, law, name, tau)
+        return sol, arm, _own_checks(game, x, k0, samples, opts, seed, law, tau), None
+    plan = auto_proposal(game, x, k0, opts=opts, seed=seed, settings=choice.value, tau=tau)
     chosen = plan.choice.get("chosen") or ("plain" if plan.proposal is None else "plan")
     sol, arm = _estimate(game, x, k0, samples, opts, key, plan.proposal, chosen, tau)
     checks = [_Arm(b.sampler, b.law, b.samples, 1 + i, [b]) for i, b in enumerate(plan.checks)]
-    checks[0].first_key = sprandom.seed_key(seed, sprandom.Stream.AUTO_PILOT)  # the plain pilot
     sol.warnings[:0] = plan.warnings
     sol.importance = plan.describe()
     sol.seconds += plan.seconds
@@ -120,39 +167,31 @@ def _round(game: Game, x, k0: int, opts: EngineOptions, seed: int, arms: list[_A
         arm.draw(game, x, k0, opts, sprandom.seed_key(seed, sprandom.Stream.VERDICT, arm.index, len(arm.batches)), tau)
 
 
-def _with_weights(game: Game, x, k0: int, opts: EngineOptions, arms: list[_Arm], tau: float) -> None:
-    """``samples="auto"`` pools k̂ over every path: an arm whose first batch came without per-path
-    weights (the estimate's plain batch, auto's pilot) has it drawn again with them (the same key:
-    the same paths)."""
-    for arm in arms:
-        first = arm.batches[0]
-        if first.logw is None and first.law is None and arm.first_key is not None:
-            arm.batches.clear()
-            arm.draw(game, x, k0, opts, arm.first_key, tau)
-
-
 def _sample_until(game: Game, x, k0: int, opts: EngineOptions, seed: int, arm: _Arm, checks: list[_Arm],
-                  max_samples: int, tolerance: float | None, tau: float) -> tuple[Verdict, dict]:
-    """``samples="auto"``: rounds of batches until the verdict holds and u*'s standard error is within
-    ``tolerance``, or the budget would be exceeded."""
+                  max_samples: int, tolerance: float | None, p_tolerance: float | None, tau: float
+                  ) -> tuple[Verdict, dict]:
+    """``samples="auto"``: rounds of batches until the verdict holds and u*'s and P*_fail's standard errors are
+    within ``tolerance`` and ``p_tolerance``, or the budget would be exceeded."""
     arms = [arm, *checks]
-    _with_weights(game, x, k0, opts, arms, tau)
     per_round = sum(a.samples for a in arms)
     while True:
         verdict = judge(arm.pooled(), [c.pooled() for c in checks])
         u_se = np.asarray(verdict.stderr["u_se"], float)
-        within = tolerance is None or (u_se.size == 0 or float(np.max(u_se)) <= tolerance)
+        p_se = float(np.asarray(verdict.stderr["p_fail_se"], float).reshape(-1)[0])
+        within = ((tolerance is None or u_se.size == 0 or float(np.max(u_se)) <= tolerance)
+                  and (p_tolerance is None or p_se <= p_tolerance))
         drawn = sum(a.samples * len(a.batches) for a in arms)
         if verdict.reliable and within:
-            stopped = "reliable" if tolerance is None else "reliable, u* standard error within tolerance"
+            stopped = "reliable" + ("" if tolerance is None else ", u* standard error within tolerance") + (
+                "" if p_tolerance is None else ", P*_fail standard error within p_tolerance")
             break
         if drawn + per_round > max_samples:
             stopped = "budget spent"
             break
         _round(game, x, k0, opts, seed, arms, tau)
     info = dict(stopped=stopped, paths=drawn, estimate_paths=arm.samples * len(arm.batches),
-                batches=len(arm.batches), max_samples=int(max_samples), tolerance=tolerance,
-                u_stderr=u_se.tolist(), reliable=verdict.reliable)
+                batches=len(arm.batches), max_samples=int(max_samples), tolerance=tolerance, p_tolerance=p_tolerance,
+                u_stderr=u_se.tolist(), p_fail_stderr=p_se, reliable=verdict.reliable)
     return verdict, info
 
 
@@ -169,15 +208,16 @@ def _advice(failed: list[str], messages: list[str], auto: bool) -> str:
             "max_samples=...) or use a better-placed proposal before trusting u*, v* or P*_fail")
 
 
-def checked_solve(game: Game, x: np.ndarray, k0: int, samples, opts: EngineOptions, seed: int, proposal, *,
-                  max_samples: int | None = None, tolerance: float | None = None, tau: float = 0.0) -> Solution:
+def checked_solve(game: Game, x: np.ndarray, k0: int, samples, opts: EngineOptions, seed: int, choice: ProposalChoice,
+                  *, max_samples: int | None = None, tolerance: float | None = None, p_tolerance: float | None = None,
+                  tau: float = 0.0, time_step: bool = True, extrapolate: bool = False) -> Solution:
     """:func:`saddlepath.solve` after its inputs are checked: the estimate and its verdict (module notes)."""
     t_start = time.perf_counter()
     auto_samples = isinstance(samples, str)
-    sol, arm, checks, _ = _first(game, x, k0, AUTO_BATCH if auto_samples else int(samples), opts, seed, proposal, tau)
+    sol, arm, checks, _ = _first(game, x, k0, AUTO_BATCH if auto_samples else int(samples), opts, seed, choice, tau)
     if auto_samples:
         budget = DEFAULT_MAX_SAMPLES if max_samples is None else check_count("max_samples", max_samples, minimum=2)
-        verdict, info = _sample_until(game, x, k0, opts, seed, arm, checks, budget, tolerance, tau)
+        verdict, info = _sample_until(game, x, k0, opts, seed, arm, checks, budget, tolerance, p_tolerance, tau)
         pooled = arm.pooled()
         fresh = solution_from(pooled.res, 0, game, pooled, x, game.t0 + k0 * game.dt + tau)
         fresh.warnings[:0] = [w for w in sol.warnings if not w.startswith("degenerate weights")]
@@ -186,14 +226,18 @@ def checked_solve(game: Game, x: np.ndarray, k0: int, samples, opts: EngineOptio
         if info["stopped"] == "budget spent":
             sol.warnings.append(f"samples='auto': the budget of {info['max_samples']} paths is spent before the "
                                 "verdict held" + ("" if tolerance is None else " with u*'s standard error within "
-                                                  f"{tolerance:g}"))
+                                                  f"{tolerance:g}")
+                                + ("" if p_tolerance is None else f" and P*_fail's within {p_tolerance:g}"))
     else:
         verdict = judge(arm.pooled(), [c.pooled() for c in checks])
     sol = with_verdict(sol, verdict)
+    if time_step or extrapolate:
+        sol = _with_time_step(sol, _time_step(game, x, k0, opts, arm, tau), game, extrapolate)
     sol.seconds = time.perf_counter() - t_start
     if not sol.reliable:
+        said = [*verdict.messages] + [w for w in sol.warnings if w.startswith("time step:")]
+        advice = [_advice(verdict.failed, verdict.messages, sol.importance is not None)] if not verdict.reliable else []
         warnings.warn(f"saddlepath.solve: unreliable estimate at x={np.asarray(x).tolist()}, t={sol.t:g}: "
-                      + "; ".join(verdict.messages) + ". What to do: "
-                      + _advice(verdict.failed, verdict.messages, sol.importance is not None),
+                      + "; ".join(said) + "." + (" What to do: " + advice[0] if advice else ""),
                       RuntimeWarning, stacklevel=3)
     return sol

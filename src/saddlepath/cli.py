@@ -1,4 +1,4 @@
-"""Command line: ``saddlepath solve|simulate|calibrate|experiment|list``.
+"""Command line: ``saddlepath solve|simulate|calibrate|experiment|list|cache``.
 
 Examples::
 
@@ -8,6 +8,7 @@ Examples::
     saddlepath calibrate pursuit-evasion --target 0.1 --figure eta.png
     saddlepath experiment paper-exp2 --out results/exp2 --runs 100 --samples 10000
     saddlepath experiment paper-exp2 --out results/exp2 --resume
+    saddlepath cache info
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from pathlib import Path
 
 import matplotlib
 
-from . import examples
+from . import _disk_cache, examples
 from ._api import solve
+from ._closed_loop.run_options import RunOptions
 from ._closed_loop.simulate import DEFAULT_DEFENSIVE, simulate
 from ._engine import random as sprandom
 from ._engine.options import EngineOptions
@@ -81,25 +83,26 @@ def _overrides(items: list[str] | None) -> dict:
     return out
 
 
-def _importance(args, game=None, x=None):
-    """``simulate``'s ``importance`` argument from the command line (default: ``"auto"``)."""
+def _proposal(args, game=None, x=None):
+    """``simulate``'s ``proposal`` argument from the command line (default: ``"auto"``), for
+    :func:`saddlepath._planning.choice.parse_proposal`."""
     defensive = DEFAULT_DEFENSIVE if args.defensive is None else args.defensive
     if args.tracking is not None:
-        if args.importance:
-            raise SystemExit("--tracking and --importance are two different proposals: give one")
+        if args.proposal:
+            raise SystemExit("--tracking and --proposal are two different proposals: give one")
         if args.warmup:
-            raise SystemExit("--warmup applies to --importance (warm starts), not to --tracking")
+            raise SystemExit("--warmup applies to --proposal warm, not to --tracking")
         if not (args.tracking >= 0):
             raise SystemExit(f"--tracking must be a stiffness >= 0, got {args.tracking}")
         return tracking_proposal(game, x, stiffness=args.tracking, defensive=defensive)
-    mode = args.importance or "auto"
+    mode = args.proposal or "auto"
     if mode == "plain":
         if args.defensive is not None or args.warmup:
-            raise SystemExit("--defensive and --warmup need importance sampling, not --importance plain")
-        return False
+            raise SystemExit("--defensive and --warmup need importance sampling, not --proposal plain")
+        return None
     if mode == "auto":
         if args.warmup:
-            raise SystemExit("--warmup applies to --importance warm, not to --importance auto")
+            raise SystemExit("--warmup applies to --proposal warm, not to --proposal auto")
         return AutoImportance() if args.defensive is None else AutoImportance(defensive=args.defensive)
     return WarmStart(defensive=defensive, warmup=args.warmup)
 
@@ -145,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x", type=float, nargs="+", default=None, help="state (default: the example's start state)")
     p.add_argument("--t", type=float, default=None, help="time on the grid t0 + k*dt (default t0)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="floating-point precision")
-    p.add_argument("--proposal", "--importance", dest="importance", choices=("auto", "plain"), default="auto",
+    p.add_argument("--proposal", "--importance", dest="proposal", choices=("auto", "plain"), default="auto",
                    help="'auto' (the default): importance sampling with a proposal planned from x where plain "
                         "weights are concentrated, checked against the plain batch (saddlepath._planning.auto); "
                         "'plain': the paper's plain estimator (--importance is the old name)")
@@ -153,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --samples auto: the most paths the estimate and its checks draw (default 1000000)")
     p.add_argument("--tolerance", type=float, default=None,
                    help="with --samples auto: stop once u*'s largest standard error is at most this")
+    p.add_argument("--p-tolerance", type=float, default=None,
+                   help="with --samples auto: stop once P*_fail's standard error is at most this")
     _add_common(p)
 
     p = sub.add_parser("simulate", help="play the game in closed loop and report the failure probability",
@@ -162,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=100, help="number of closed-loop runs (default 100)")
     p.add_argument("--agent", default="saddle", choices=("saddle", "unaware", "none"), help="agent policy")
     p.add_argument("--adversary", default="saddle", choices=("saddle", "none"), help="adversary policy")
-    p.add_argument("--proposal", "--importance", dest="importance", nargs="?", const="warm", default=None,
+    p.add_argument("--proposal", "--importance", dest="proposal", nargs="?", const="warm", default=None,
                    choices=("auto", "plain", "warm"),
                    help="importance sampling for the decisions (simulate(proposal=...); --importance is the old "
                         "name): 'auto' (the default) plans a proposal from the start state and re-plans each run "
@@ -174,9 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decision-period", type=float, default=None,
                    help="how long a decision is held, a multiple of the game's dt (default: dt)")
     p.add_argument("--defensive", type=float, default=None,
-                   help="with --importance or --tracking: share of the paths drawn from the plain law (default 0.1)")
+                   help="with --proposal or --tracking: share of the paths drawn from the plain law (default 0.1)")
     p.add_argument("--warmup", type=int, default=0,
-                   help="with --importance: refinement iterations at each run's first decision (default 0)")
+                   help="with --proposal warm: refinement iterations at each run's first decision (default 0)")
     p.add_argument("--tracking", type=float, default=None, metavar="STIFFNESS",
                    help="importance sampling with one state-feedback proposal for every decision: the "
                         "minimum-action path from the start state and LQR tracking of it, with this extra "
@@ -216,7 +221,28 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
 
     sub.add_parser("list", help="list the examples and experiments")
+
+    p = sub.add_parser("cache", help="the persistent compilation cache: where it is, how big, or empty it",
+                       description="saddlepath keeps XLA's compiled programs on disk, so that a new process does not "
+                                   "compile them again (docs: Getting started, 'The compilation cache').")
+    p.add_argument("action", choices=("info", "clear"), help="'info': location, entries and size; 'clear': empty it")
+    p.add_argument("--all-cpus", action="store_true",
+                   help="with clear: every CPU's subdirectory (default: this CPU's only)")
     return ap
+
+
+def _cache(args) -> int:
+    """``saddlepath cache info|clear``."""
+    if args.action == "clear":
+        gone = _disk_cache.clear(everything=args.all_cpus)
+        print(f"removed {gone['files']} cached programs ({gone['bytes'] / 1e6:.1f} MB) from {gone['path']}")
+        return 0
+    info = _disk_cache.info()
+    state = "on" if info["enabled"] else f"off ({info['reason']})"
+    owner = " (set by you for JAX; saddlepath cache clear does not touch it)" if info["owner"] == "user" else ""
+    print(f"compilation cache: {state}{owner}\n  directory: {info['path']}\n"
+          f"  entries:   {info['entries']} ({info['bytes'] / 1e6:.1f} MB of at most {info['max_bytes'] / 1e9:.0f} GB)")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -231,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, fn in EXPERIMENTS.items():
             print(f"  {name:16s} {(fn.__doc__ or '').strip().splitlines()[0]}")
         return 0
+    if args.command == "cache":
+        return _cache(args)
 
     if getattr(args, "samples", None) == "auto" and args.command != "solve":
         raise SystemExit("--samples auto applies to solve only")
@@ -290,9 +318,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "solve":
             return _solve(args, game, x, samples)
         ro = simulate(game, x, runs=args.runs, samples=samples, seed=args.seed, agent=args.agent,
-                      adversary=args.adversary, bridge=not args.no_bridge, batch=args.batch,
-                      progress=not args.no_progress, proposal=_importance(args, game, x), decisions=args.decisions,
-                      decision_period=args.decision_period)
+                      adversary=args.adversary, proposal=_proposal(args, game, x), decisions=args.decisions,
+                      decision_period=args.decision_period, engine=EngineOptions(bridge=not args.no_bridge),
+                      run=RunOptions(batch=args.batch, progress=not args.no_progress))
     except (ValueError, FloatingPointError) as e:
         print(f"saddlepath: error: {e}", file=sys.stderr)
         return 2
@@ -318,11 +346,12 @@ def main(argv: list[str] | None = None) -> int:
 def _solve(args, game, x, samples) -> int:
     """``saddlepath solve``: the estimate with its verdict (``reliable`` and ``diagnostics`` in --json)."""
     auto = samples == "auto"
-    if not auto and (args.max_samples is not None or args.tolerance is not None):
-        raise SystemExit("--max-samples and --tolerance apply to --samples auto")
-    sol = solve(game, x, t=args.t, samples=samples, seed=args.seed, bridge=not args.no_bridge, dtype=args.dtype,
-                proposal=None if args.importance == "plain" else "auto",
-                **(dict(max_samples=args.max_samples, tolerance=args.tolerance) if auto else {}))
+    if not auto and (args.max_samples is not None or args.tolerance is not None or args.p_tolerance is not None):
+        raise SystemExit("--max-samples, --tolerance and --p-tolerance apply to --samples auto")
+    sol = solve(game, x, t=args.t, samples=samples, seed=args.seed, proposal=args.proposal,
+                engine=EngineOptions(bridge=not args.no_bridge, dtype=args.dtype),
+                **(dict(max_samples=args.max_samples, tolerance=args.tolerance, p_tolerance=args.p_tolerance)
+                   if auto else {}))
     print(json.dumps(sol.to_dict(), indent=2, default=str) if args.json else sol)
     return 0
 
@@ -330,7 +359,7 @@ def _solve(args, game, x, samples) -> int:
 def _calibrate(args, game, x, samples: int) -> int:
     """``saddlepath calibrate``: print (and plot) the calibrated eta."""
     cal = calibrate_eta(game, x, args.target, t=args.t, samples=samples, seed=args.seed,
-                        options=EngineOptions(bridge=not args.no_bridge))
+                        engine=EngineOptions(bridge=not args.no_bridge))
     out = cal.to_dict()
     if args.figure is not None:
         import matplotlib.pyplot as plt  # matplotlib only for a figure (see the imports)

@@ -62,8 +62,8 @@ def main(argv=None) -> int:
     game = examples.unicycle(gamma2=3.0, eta=1.0)
     x0 = examples.get("unicycle").start
     print(f"\n== unicycle, gamma^2=3, eta=1: {a.runs} runs per agent, {a.samples} samples per decision ==")
-    series = [("saddle", "saddle", a.samples, False, "agent aware of the adversary"),
-              ("unaware", "unaware", a.samples, False, "unaware agent")]
+    series = [("saddle", "saddle", a.samples, None, "agent aware of the adversary"),
+              ("unaware", "unaware", a.samples, None, "unaware agent")]
     if a.auto_samples:
         series.append(("saddle_auto", "saddle", a.auto_samples, "auto", "aware agent, importance='auto'"))
     fig, axes = plt.subplots(1, len(series), figsize=(5 * len(series), 5))

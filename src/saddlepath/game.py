@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cache import LRU
+from ._cache import signed_distance_batch
 from .sets import SafeSet
 
 __all__ = ["Game", "GameStructure", "GameParameters", "MatrixField", "LinearizationError", "Augmentation"]
@@ -34,7 +34,6 @@ ArrayOrFn = Any  # a constant array, or a callable (x, t) -> array written with 
 
 
 #: the safe sets' batched signed distance, jitted once per geometry (every Game samples states)
-_SIGNED_DISTANCE = LRU("signed distance", 16)
 
 
 class LinearizationError(ValueError):
@@ -490,7 +489,21 @@ class Game:
         """The numbers compiled kernels take as inputs (:class:`GameParameters`).  ``unaware``: also
         the single-agent game's λ (:meth:`without_adversary`), which raises where it has none;
         ``lam=False``: no λ at all (NaN; for code that does not use it, e.g. grid solvers of games
-        without Assumption 1)."""
+        without Assumption 1).  Unpacked once per game and kept (a game is immutable: ``replace`` makes
+        a new one), so every layer below an entry point reads the same numbers at no cost."""
+        key = (bool(unaware), bool(lam))
+        memo = self.__dict__.setdefault("_parameters_memo", {})
+        if key not in memo:
+            other = memo.get((key[0], not key[1]))
+            if other is not None and not lam:  # the same numbers without λ
+                memo[key] = other._replace(lam=np.float64(np.nan))
+            elif other is not None:
+                memo[key] = other._replace(lam=np.float64(self.lam))
+            else:
+                memo[key] = self._unpack_parameters(*key)
+        return memo[key]
+
+    def _unpack_parameters(self, unaware: bool, lam: bool) -> GameParameters:
         consts = self._consts
         lam_u = self.without_adversary().lam if unaware else np.nan
         empty = np.zeros(0)
@@ -511,7 +524,7 @@ class Game:
         rng = np.random.default_rng(seed)
         n = self._n
         b = self.safe_set.bounds()
-        sd = _SIGNED_DISTANCE.get(self.safe_set.key(), lambda: jax.jit(jax.vmap(self.safe_set.signed_distance)))
+        sd = signed_distance_batch(self.safe_set)
         found: list[np.ndarray] = []
         for _ in range(50):
             X = rng.normal(0.0, scale, size=(max(64, 4 * count), n))
@@ -558,6 +571,8 @@ class Game:
         new = dataclasses.replace(self, **changes)
         if "lam" in self.__dict__ and set(changes) <= _LAMBDA_FREE:
             new.__dict__["lam"] = self.__dict__["lam"]  # λ depends on none of the changed fields
+        if "_parameters_memo" in self.__dict__ and set(changes) <= _PARAMETER_FREE:
+            new.__dict__["_parameters_memo"] = dict(self.__dict__["_parameters_memo"])  # nor do the numbers
         return new
 
     def describe(self) -> dict:
@@ -568,8 +583,10 @@ class Game:
         return out
 
 
+#: fields the kernels' numbers (:meth:`Game.parameters`) do not depend on
+_PARAMETER_FREE = frozenset({"V", "psi", "name", "params", "dt"})
 #: fields λ does not depend on (Assumption 1 involves Σ, G_u, G_v, R_u, R_v and the states sampled)
-_LAMBDA_FREE = frozenset({"eta", "V", "psi", "name", "params"})
+_LAMBDA_FREE = frozenset({"eta", "V", "psi", "name", "params", "dt"})
 
 
 def _linearization_constant(game: Game, points: int = 64, rtol: float = 1e-6) -> float:

@@ -18,21 +18,23 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
-import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import brentq
 from scipy.special import logsumexp
 
 from ._api import solve
 from ._checks import check_count
+from ._deprecations import legacy
 from ._engine import random as sprandom
-from ._engine.options import EngineOptions, dtype_of
-from ._estimate.estimator import get_estimator
+from ._engine.options import EngineOptions
 from ._estimate.inputs import solve_inputs
+from ._estimate.plain import plain_batch
 from ._estimate.solution import Solution
 from ._estimate.verdict import AGREEMENT_Z, host_pareto_k
+from ._planning.auto import auto_proposal
+from ._planning.choice import parse_proposal
 from .game import Game
-from .importance import as_proposal, check_feedback
+from .importance.solve import proposal_batch
 from .weights import DEGENERATE_ESS, pareto_k_threshold
 
 __all__ = ["Calibration", "EtaCurve", "calibrate_eta", "check_root", "failure_curve"]
@@ -75,26 +77,21 @@ class EtaCurve:
         return int(np.sum(self.exited == 0))
 
 
-def failure_curve(game: Game, x, t: float | None = None, samples: int = 100_000, seed: int = 0, *,
-                  proposal=None, options: EngineOptions | None = None) -> EtaCurve:
+@legacy(positional=("samples", "seed"), renamed=dict(options="engine"))
+def failure_curve(game: Game, x, t: float | None = None, *, samples: int = 100_000, seed: int = 0, proposal="auto",
+                  engine: EngineOptions | None = None) -> EtaCurve:
     """The batch of weighted paths from ``(x, t)`` that :func:`calibrate_eta` reweights in ``η``.
 
-    ``proposal`` is an importance-sampling proposal (:mod:`saddlepath.importance`); its likelihood
-    ratio is part of every path's weight."""
-    x, k0, opts, _ = solve_inputs(game, x, t, samples, seed, options)  # solve's checks; the key is our own
+    ``proposal`` as in :func:`saddlepath.solve` (:func:`saddlepath._planning.choice.parse_proposal`):
+    ``"auto"`` (the default) plans where plain weights are concentrated and draws the calibration batch
+    under what it chose; a proposal's likelihood ratio is part of every path's weight."""
+    x, k0, opts, _ = solve_inputs(game, x, t, samples, seed, engine)  # solve's checks; the key is our own
     key = sprandom.seed_key(seed, CALIBRATION_STREAM)
-    args = (jnp.asarray(x[None]), k0, jnp.zeros(1, jnp.uint32), jnp.ones(1, bool), key)
-    if proposal is None:
-        est = get_estimator(game, 1, int(samples), opts, per_path=True)
-        res = est(*args)
+    law = _calibration_law(game, x, k0, opts, seed, proposal)
+    if law is None:
+        res, _ = plain_batch(game, x, k0, int(samples), opts, key)
     else:
-        prop = as_proposal(proposal)
-        if prop.feedback is not None:
-            check_feedback(game, prop.feedback, x, float(game.t0 + k0 * game.dt))
-        est = get_estimator(game, 1, int(samples), opts, proposal=True, feedback=prop.feedback,
-                            defensive=float(prop.defensive))
-        res = est(*args, jnp.asarray(prop.sequence(game, k0)[None], dtype_of(opts.dtype)))
-    res = res.host()
+        res, _ = proposal_batch(game, x, k0, int(samples), opts, key, law)
     if int(res.nonfinite[0]):
         raise FloatingPointError(f"the dynamics produced non-finite values on {int(res.nonfinite[0])} of "
                                  f"{samples} sample paths from x={x.tolist()}: check f, Sigma, V and psi")
@@ -102,6 +99,17 @@ def failure_curve(game: Game, x, t: float | None = None, samples: int = 100_000,
     ok = np.isfinite(logw)
     return EtaCurve(logw=logw[ok], exited=np.asarray(res.exited[0], np.float64)[ok], eta0=float(game.eta),
                     lam=float(game.lam))
+
+
+def _calibration_law(game: Game, x, k0: int, opts: EngineOptions, seed: int, proposal):
+    """The proposal the calibration batch is drawn under (``None``: plain): the one given, or auto's choice."""
+    choice = parse_proposal(proposal, "failure_curve")
+    if choice.kind in ("warm", "sampler"):
+        raise TypeError(f"failure_curve: proposal={proposal!r} learns from decision to decision; give 'auto', None "
+                        "or a fixed proposal")
+    if choice.kind == "auto":
+        return auto_proposal(game, x, k0, opts=opts, seed=seed, settings=choice.value).proposal
+    return choice.value
 
 
 @dataclass
@@ -171,7 +179,8 @@ def _grid(curve: EtaCurve, eta: float, points: int = 61) -> dict:
 def check_root(curve: EtaCurve, eta: float, target: float, sol: Solution, z_max: float = AGREEMENT_Z) -> None:
     """Refuse (``ValueError``, saying why) a calibrated ``η`` whose failure probability is not reliably
     known: the calibration batch's weights at ``η`` are heavy-tailed (Pareto k̂ above
-    :func:`~saddlepath.weights.pareto_k_threshold`), the confirming solve's verdict fails, or the batch's
+    :func:`~saddlepath.weights.pareto_k_threshold`), the confirming solve's verdict fails (its time-step check
+    only where it flags ``P*_fail``), or the batch's
     ``P*_fail(η)`` and the fresh solve's disagree by more than ``z_max`` combined standard errors."""
     lw = curve.log_weights(eta)
     k = host_pareto_k(lw)
@@ -180,10 +189,14 @@ def check_root(curve: EtaCurve, eta: float, target: float, sol: Solution, z_max:
     if not k <= threshold:
         raise ValueError(f"{where} is unreliable: the calibration batch's weights at η are heavy-tailed (Pareto k̂ = "
                          f"{k:.2f} above {threshold:.2f} for {lw.size} paths); use more samples or a proposal")
-    if sol.reliable is False:
+    failed = [f for f in sol.diagnostics.get("failed", []) if f != "time_step"]
+    step = sol.diagnostics.get("time_step", {})
+    p_step = [m for m in step.get("messages", []) if m.startswith("P*_fail")]
+    if failed or p_step:  # the time step's error in u* or v* alone does not touch the root
         raise ValueError(f"{where} is unreliable: the confirming solve at η fails its verdict ("
-                         + "; ".join(w.removeprefix("unreliable estimate: ") for w in sol.warnings
-                                     if w.startswith("unreliable estimate")) + "); use more samples or a proposal")
+                         + "; ".join([w.removeprefix("unreliable estimate: ") for w in sol.warnings
+                                      if w.startswith("unreliable estimate")] + p_step)
+                         + "); use more samples or a proposal")
     pred, pred_se, _ = curve.at(eta)
     z = (sol.failure_probability - pred) / np.hypot(pred_se, sol.failure_probability_stderr)
     if not abs(z) <= z_max:
@@ -193,15 +206,18 @@ def check_root(curve: EtaCurve, eta: float, target: float, sol: Solution, z_max:
                          "or a proposal")
 
 
-def calibrate_eta(game: Game, x, target: float, t: float | None = None, samples: int = 100_000, seed: int = 0, *,
-                  proposal=None, options: EngineOptions | None = None, min_ess: float = DEGENERATE_ESS,
+@legacy(positional=("samples", "seed"), renamed=dict(options="engine"))
+def calibrate_eta(game: Game, x, target: float, t: float | None = None, *, samples: int = 100_000, seed: int = 0,
+                  proposal="auto", engine: EngineOptions | None = None, min_ess: float = DEGENERATE_ESS,
                   confirm_samples: int | None = None) -> Calibration:
     """The exit cost ``η`` whose saddle point leaves the safe set with probability ``target``.
 
     One batch of ``samples`` weighted paths from ``(x, t)`` gives ``P*_fail(η)`` for every ``η``
     (see the module docstring); the root of ``P*_fail(η) = target`` is found on it exactly, then
     ``P*_fail`` and the saddle point at that ``η`` are re-estimated by one :func:`saddlepath.solve`
-    from fresh paths (``confirm_samples``, default ``samples``).
+    from fresh paths (``confirm_samples``, default ``samples``).  ``samples`` defaults to 10⁵ (10× ``solve``'s):
+    a root of ``P*_fail(η)`` rests on the paths that stay safe.  ``proposal`` and ``engine`` are those of
+    :func:`saddlepath.solve`.
 
     Raises ``ValueError`` for a target outside ``(0, 1)``, a target at or above ``P*_fail(0⁺)``
     (no ``η > 0`` fails that often), a root the batch cannot resolve (effective sample size
@@ -216,7 +232,7 @@ def calibrate_eta(game: Game, x, target: float, t: float | None = None, samples:
     if confirm_samples is not None:
         confirm_samples = check_count("confirm_samples", confirm_samples, minimum=2)
     t_start = time.perf_counter()
-    curve = failure_curve(game, x, t, samples, seed, proposal=proposal, options=options)
+    curve = failure_curve(game, x, t, samples=samples, seed=seed, proposal=proposal, engine=engine)
     p0 = curve.limit_at_zero
     if curve.survivors == 0:
         raise ValueError(f"all {len(curve.logw)} paths of the batch exit before T: P*_fail is 1 for every η on it, "
@@ -238,7 +254,7 @@ def calibrate_eta(game: Game, x, target: float, t: float | None = None, samples:
     game_eta = game.replace(eta=eta)
     with warnings.catch_warnings():  # an unreliable confirmation is refused below, with the verdict's reasons
         warnings.filterwarnings("ignore", message="saddlepath.solve: unreliable estimate", category=RuntimeWarning)
-        sol = solve(game_eta, x, t, samples=int(confirm_samples or samples), seed=seed, options=options,
+        sol = solve(game_eta, x, t, samples=int(confirm_samples or samples), seed=seed, engine=engine,
                     proposal=proposal)
     check_root(curve, eta, target, sol)
     cal = Calibration(eta=eta, target=target, failure_probability=sol.failure_probability,

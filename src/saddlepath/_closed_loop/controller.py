@@ -24,10 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import check_count
+from .._deprecations import legacy
 from .._engine import random as sprandom
 from .._engine.options import EngineOptions, dtype_of
 from .._estimate.estimates import Estimates
 from .._estimate.inputs import check_state, engine_options
+from .._planning.choice import parse_proposal
 from ..game import Game
 from ..policies import Policy, Zero, as_policy
 from .samplers import Sampler, as_sampler
@@ -240,24 +242,29 @@ class Controller:
     probability, the planning record).  :func:`saddlepath.simulate` runs the same code for many
     runs at once.
 
-    Parameters are those of :func:`saddlepath.simulate` (``samples``, ``proposal``, ``decisions``,
-    ``decision_period``, ``seed``, ``agent``, ``adversary``, ``options``).  Decisions are made at
-    times on the game's grid ``t0 + kΔ`` and, where adaptive decisions refine, at the grid's
-    dyadic parts ``Δ/2^j``; a call at another time decides (or holds) as of the last such time
-    before it.
+    Parameters are those of :func:`saddlepath.simulate`, with the same names, defaults and values
+    (``samples``, ``seed``, ``agent``, ``adversary``, ``proposal``, ``decisions``, ``decision_period``,
+    ``engine``); a latency-bound loop passes fewer ``samples`` (10³ decide in about 5–20 ms on two
+    cores, docs: Benchmarks).  Decisions are made at times on the game's grid ``t0 + kΔ`` and, where
+    adaptive decisions refine, at the grid's dyadic parts ``Δ/2^j``; a call at another time decides (or
+    holds) as of the last such time before it.
     """
 
-    def __init__(self, game: Game, samples: int = 1000, proposal="auto", *, decisions="fixed",
-                 decision_period: float | None = None, seed: int = 0, agent="saddle", adversary="saddle",
-                 options: EngineOptions | None = None):
+    @legacy(positional=("samples", "proposal"), renamed=dict(options="engine"))
+    def __init__(self, game: Game, *, samples: int = 10_000, seed: int = 0, agent="saddle", adversary="saddle",
+                 proposal="auto", decisions="fixed", decision_period: float | None = None,
+                 engine: EngineOptions | None = None):
+        if isinstance(samples, str):
+            raise ValueError(f"Controller takes a sample count per decision, got samples={samples!r} (samples='auto' "
+                             "applies to solve)")
         self.game, self.samples = game, check_count("samples", samples, minimum=2)
         self.seed = sprandom.check_seed(seed)
-        self.opts = engine_options(options)
+        self.opts = engine_options(engine)
         self.agent, self.adversary = as_policy(agent, "agent"), as_policy(adversary, "adversary")
         if not game.has_adversary:
             self.adversary = Zero()
         self.adaptive, self.period_steps, _ = decision_schedule(decisions, decision_period, game)
-        self.proposal = proposal
+        self.proposal = parse_proposal(proposal, "Controller").value  # checked now, not at the first reset
         self._batch: BatchController | None = None
         self.last: Decision | None = None
         self.plan = None

@@ -32,20 +32,20 @@ from .._engine.options import EngineOptions, dtype_of
 from .._estimate.estimates import Estimates
 from .._estimate.estimator import BoundEstimator, get_estimator
 from .._planning.auto import AutoImportance, auto_proposal
+from .._planning.choice import parse_proposal
 from .._planning.replan import AutoLoop, Replanner
 from ..game import Game
 from ..importance import Proposal, WarmStart, degenerate_runs, plain_fallback
+from ..importance.warm_start import DEFAULT_DEFENSIVE
 from ..policies import Policy
 
-__all__ = ["Sampler", "Decisions", "PlainSampler", "ProposalSampler", "WarmStartSampler", "AutoSampler", "as_sampler",
-           "resolve_proposal", "DEFAULT_DEFENSIVE"]
+__all__ = ["Sampler", "SamplerState", "Decisions", "register_method", "method_sampler", "PlainSampler",
+           "ProposalSampler", "WarmStartSampler", "AutoSampler", "as_sampler", "resolve_proposal", "DEFAULT_DEFENSIVE"]
 
-#: the defensive share of ``proposal=True`` (a default :class:`~saddlepath.importance.WarmStart`)
-DEFAULT_DEFENSIVE = 0.1
 
 
 @dataclass
-class Decisions:
+class SamplerState:
     """What every sampler keeps for a batch: its estimators, the runs' fallback counts, and its own
     state (``inner``: a warm start's sequences, a re-planner)."""
 
@@ -58,6 +58,10 @@ class Decisions:
     extra: dict = field(default_factory=dict)
 
 
+#: the old name of :class:`SamplerState` (a sampler's batch state is not a decision)
+Decisions = SamplerState
+
+
 class Sampler(abc.ABC):
     """How a batch of runs gets its decisions' estimates (see the module notes)."""
 
@@ -65,13 +69,13 @@ class Sampler(abc.ABC):
     sampled: bool = True
 
     @abc.abstractmethod
-    def init(self, game: Game, runs: int, samples: int, opts: EngineOptions, needs: dict) -> Decisions:
+    def init(self, game: Game, runs: int, samples: int, opts: EngineOptions, needs: dict) -> SamplerState:
         """The batch's state: compiled estimators for ``runs`` runs of ``samples`` paths (``needs``:
         the estimates the policies read, e.g. ``{"unaware": True}``)."""
 
     @abc.abstractmethod
-    def decide(self, state: Decisions, x, k0: int, tau: float, run_ids, active, key,
-               first: float | None = None) -> tuple[Estimates, Decisions]:
+    def decide(self, state: SamplerState, x, k0: int, tau: float, run_ids, active, key,
+               first: float | None = None) -> tuple[Estimates, SamplerState]:
         """The estimates of the runs ``active`` at states ``x (R, n)`` and time ``t0 + k0 Δ + tau``
         (``0 <= tau < Δ``), from the noise ``key``, with sample paths whose first step is ``first`` long
         (``None``: the grid's ``Δ``; a decision held shorter estimates over its hold)."""
@@ -80,9 +84,36 @@ class Sampler(abc.ABC):
         """The settings, for results files."""
         return dict(proposal=type(self).__name__)
 
-    def records(self, state: Decisions) -> dict:
+    def records(self, state: SamplerState) -> dict:
         """Per-run records of the batch (``replanned``, ``plan_seconds``, ``fallbacks``)."""
         return dict(fallbacks=state.fallbacks.copy() if self.sampled else None)
+
+    def summary(self) -> dict:
+        """What the closed loop's ``Rollouts.extra`` records of this sampler after the runs (default: nothing)."""
+        return {}
+
+
+#: the closed loops of methods other than the path integral (``simulate(method=...)``): ``(parse, sampler)``
+#: pairs, registered by the methods' packages (:func:`register_method`), so that this layer imports none
+_METHODS: list[tuple] = []
+
+
+def register_method(parse, sampler) -> None:
+    """Register a ``method=``: ``parse(method)`` gives its settings, or ``None`` where ``method`` is another's;
+    ``sampler(settings, x0, seed)`` the :class:`Sampler` of a closed loop from ``x0``."""
+    _METHODS.append((parse, sampler))
+
+
+def method_sampler(method):
+    """``None`` for the path integral (``"path_integral"``), else ``(settings, make)`` with
+    ``make(x0, seed)`` the registered method's sampler; a ``ValueError`` for an unknown ``method``."""
+    if isinstance(method, str) and method in ("path_integral", "exact"):
+        return None
+    for parse, sampler in _METHODS:
+        settings = parse(method)
+        if settings is not None:
+            return settings, (lambda x0, seed, settings=settings, sampler=sampler: sampler(settings, x0, seed))
+    raise ValueError(f"method must be 'path_integral', 'iterative' or a saddlepath.Iterative, got {method!r}")
 
 
 def _strip(res: Estimates) -> Estimates:
@@ -97,7 +128,7 @@ class PlainSampler(Sampler):
 
     def init(self, game, runs, samples, opts, needs):
         est = get_estimator(game, runs, samples, opts, **needs)
-        return Decisions(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int))
+        return SamplerState(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int))
 
     def decide(self, state, x, k0, tau, run_ids, active, key, first=None):
         return _strip(state.estimator(x, k0, run_ids, active, key, tau=tau, first=first)), state
@@ -122,7 +153,7 @@ class ProposalSampler(Sampler):
         seq = prop.sequence(game, 0)
         tables = jnp.asarray(np.broadcast_to(seq, (runs,) + seq.shape), dtype_of(opts.dtype))
         plain = get_estimator(game, runs, samples, opts, **needs) if prop.fallback else None
-        return Decisions(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int), inner=(tables, plain))
+        return SamplerState(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int), inner=(tables, plain))
 
     def decide(self, state, x, k0, tau, run_ids, active, key, first=None):
         tables, plain = state.inner
@@ -147,7 +178,7 @@ class WarmStartSampler(Sampler):
     def init(self, game, runs, samples, opts, needs):
         state = self.warm.init(game, runs, samples, opts, k0=0, **needs)
         est = get_estimator(game, runs, samples, opts, **needs)
-        return Decisions(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int), inner=state)
+        return SamplerState(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int), inner=state)
 
     def decide(self, state, x, k0, tau, run_ids, active, key, first=None):
         res, state.inner = self.warm.decide(state.inner, x, k0, run_ids, active, key, tau=tau, first=first)
@@ -172,7 +203,7 @@ class AutoSampler(Sampler):
         # series of one process (an experiment, a benchmark) share the compiled estimator
         est = get_estimator(game, runs, samples, opts, **{**needs, **_unaware_too(game)}, proposal=True,
                             defensive=float(self.loop.proposal.defensive), tracking=True)
-        return Decisions(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int), inner=replanner)
+        return SamplerState(est, runs, samples, bool(needs.get("unaware")), np.zeros(runs, int), inner=replanner)
 
     def decide(self, state, x, k0, tau, run_ids, active, key, first=None):
         replanner, est = state.inner, state.estimator
@@ -206,22 +237,11 @@ def _unaware_too(game: Game) -> dict:
     return {"unaware": True}
 
 
-def resolve_proposal(proposal):
+def resolve_proposal(proposal, where: str = "simulate"):
     """``None`` (the plain estimator), or the :class:`~saddlepath.importance.WarmStart`, fixed
     :class:`~saddlepath.importance.Proposal`, :class:`~saddlepath.AutoImportance` or :class:`Sampler`
-    that a closed loop's ``proposal`` argument asks for: ``"auto"``; ``None``, ``False`` or ``"plain"``
-    (the paper's plain estimator); ``True`` (a default :class:`~saddlepath.importance.WarmStart`); or
-    one of those objects."""
-    if proposal is None or proposal is False or (isinstance(proposal, str) and proposal == "plain"):
-        return None
-    if proposal is True:
-        return WarmStart(defensive=DEFAULT_DEFENSIVE)
-    if isinstance(proposal, str) and proposal == "auto":
-        return AutoImportance()
-    if isinstance(proposal, WarmStart | Proposal | AutoImportance | Sampler):
-        return proposal
-    raise TypeError("proposal must be 'auto', 'plain', a bool, None, a saddlepath.importance.WarmStart, a fixed "
-                    f"Proposal, an AutoImportance or a Sampler, got {proposal!r}")
+    that a closed loop's ``proposal`` argument asks for (:func:`saddlepath._planning.choice.parse_proposal`)."""
+    return parse_proposal(proposal, where).value
 
 
 def as_sampler(proposal, game: Game, x0, opts: EngineOptions, seed: int, agent: Policy) -> tuple[Sampler, Any]:

@@ -3,7 +3,7 @@
 Every run decides at its decision times (:mod:`saddlepath._closed_loop.controller`: every
 ``decision_period``, or sooner where adaptive decisions refine) from fresh sample paths at its
 current ``(x, t)`` (one batch serves both players, and the unaware agent too), holds the decision,
-and the *true* system moves by Euler–Maruyama steps with its own independent noise, stopping when
+and the *true* system moves by the estimator's steps (Heun's or Euler's) with its own independent noise, stopping when
 it leaves the safe set (the same bridge-corrected rule as the estimator) or at ``T``.  The runs of
 a batch advance together, each on its own schedule of steps: a run's randomness depends only on
 ``(seed, run index)``, so results do not depend on the batch size (up to floating-point rounding),
@@ -13,8 +13,7 @@ and an interrupted experiment, which re-forms the same batches of run indices, r
 from __future__ import annotations
 
 import time
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -23,51 +22,39 @@ from tqdm.auto import tqdm
 
 from .._cache import LRU
 from .._checks import check_count
+from .._deprecations import legacy
 from .._engine import random as sprandom
 from .._engine.options import EngineOptions, dtype_of
 from .._estimate.inputs import check_state, engine_options
-from .._iterative.sampler import IterativeSampler
-from .._iterative.solve import as_iterative
 from ..game import Game
 from ..policies import Policy, Zero, as_policy
 from .controller import BatchController, decision_schedule
 from .rollouts import Rollouts
-from .samplers import DEFAULT_DEFENSIVE, Sampler, as_sampler, resolve_proposal
+from .run_options import RunOptions
+from .samplers import DEFAULT_DEFENSIVE, Sampler, as_sampler, method_sampler, resolve_proposal
 from .true_system import TICKS
 
-__all__ = ["Rollouts", "simulate", "simulate_runs", "resolve_proposal", "DEFAULT_DEFENSIVE"]
-
-_WARNED: set[str] = set()
-
-
-def proposal_argument(proposal, importance, where: str):
-    """The ``proposal`` argument, or the old name ``importance`` (which warns once per process)."""
-    if importance is None:
-        return proposal
-    if where not in _WARNED:
-        _WARNED.add(where)
-        warnings.warn(f"{where}(importance=...) is now {where}(proposal=...), as in solve(); the old name will go",
-                      DeprecationWarning, stacklevel=3)
-    return importance
-
+__all__ = ["Rollouts", "RunOptions", "simulate", "simulate_runs", "resolve_proposal", "DEFAULT_DEFENSIVE"]
 
 def _default_proposal(proposal) -> bool:
     """Whether ``proposal`` is the default ``"auto"`` or ``None``: "not given" for ``method="iterative"``."""
     return proposal is None or (isinstance(proposal, str) and proposal == "auto")
 
 
-def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int = 0, agent="saddle",
-             adversary="saddle", *, proposal="auto", decisions="fixed", decision_period: float | None = None,
-             options: EngineOptions | None = None, bridge: bool | None = None, dtype: str | None = None,
-             batch: int | None = None, progress: bool = True, on_batch: Callable | None = None,
-             skip: Sequence[int] = (), importance=None, method="exact") -> Rollouts:
-    """Play the game ``runs`` times from ``x0`` with online path-integral decisions.
+@legacy(positional=("runs", "samples", "seed", "agent", "adversary"), renamed=dict(x0="x", options="engine",
+        importance="proposal"), engine_fields=("bridge", "dtype"), engine_options=engine_options,
+        run_fields=("batch", "progress", "on_batch", "skip"), run_options=RunOptions, method=True)
+def simulate(game: Game, x, *, runs: int = 100, samples: int = 10_000, seed: int = 0, agent="saddle",
+             adversary="saddle", proposal="auto", decisions="fixed", decision_period: float | None = None,
+             method="path_integral", engine: EngineOptions | None = None, run: RunOptions | None = None) -> Rollouts:
+    """Play the game ``runs`` times from ``x`` with online path-integral decisions.
 
     Parameters
     ----------
-    game, x0: the game and the start state (strictly inside the safe set).
+    game, x: the game and the start state (strictly inside the safe set).
     runs: number of independent closed-loop runs.
-    samples: sample paths per decision.
+    samples: sample paths per decision (a count: ``samples="auto"`` applies to :func:`saddlepath.solve`,
+        where one estimate may draw batches until its verdict holds; a decision per step cannot wait).
     seed: randomness of run ``r`` depends only on ``(seed, r)``.
     agent: ``"saddle"`` (u*), ``"unaware"`` (ũ*, the single-agent policy),
         ``"none"`` or a :class:`~saddlepath.policies.Policy` / callable ``(x, t) -> u``.
@@ -75,43 +62,43 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
         saddle, a :class:`~saddlepath.policies.Policy` or a callable ``(x, t) -> v``.
     proposal: the decisions' importance sampling.  ``"auto"`` (the default, or an
         :class:`~saddlepath.AutoImportance`): the proposal :func:`saddlepath._planning.auto.auto_proposal`
-        plans from ``x0`` (for the unaware agent, in its single-agent game), re-planned per run from its
+        plans from ``x`` (for the unaware agent, in its single-agent game), re-planned per run from its
         own state (``replanned`` and ``plan_seconds`` record it), or the plain estimator where plain
         weights are fine, where planning fails (with a ``RuntimeWarning``) or where the plan is no
-        better; what it chose is in ``extra["auto"]``.  ``None``, ``False`` or ``"plain"``: the paper's
-        plain estimator.  ``True``: the default :class:`~saddlepath.importance.WarmStart` (defensive share
+        better; what it chose is in ``extra["auto"]``.  ``None`` or ``"plain"``: the paper's
+        plain estimator.  ``"warm"``: the default :class:`~saddlepath.importance.WarmStart` (defensive share
         :data:`DEFAULT_DEFENSIVE`), or a ``WarmStart`` with your settings; or one fixed
         :class:`~saddlepath.importance.Proposal` used at every decision of every run (e.g.
         :func:`saddlepath.tracking_proposal`; with the proposal's ``fallback`` a decision whose ESS falls
         below its ``min_ess`` is recomputed with the plain estimator, counted in ``extra["fallbacks"]``).
+        (:func:`saddlepath._planning.choice.parse_proposal` reads it, for every entry point.)
     decisions: ``"fixed"`` (every ``decision_period``), ``"adaptive"`` (sooner where holding a
         decision risks an exit: :class:`~saddlepath.AdaptiveDecisions`), or an ``AdaptiveDecisions``.
     decision_period: how long a decision is held, a multiple of ``game.dt`` (``None``: ``dt``).
-    options: the engine's :class:`~saddlepath.EngineOptions` (default: its defaults).
-    bridge, dtype: shortcuts for ``options``' fields of those names: the Brownian-bridge exit
-        correction for the estimator *and* the true system, and ``"float32"`` or ``"float64"``
-        (with ``options``, a shortcut that disagrees with it is a ``ValueError``).
-    batch: runs advanced together (default: all, capped so that ``batch × samples <= 2·10⁶`` paths).
-    progress: show a progress bar over runs and steps.
-    on_batch: called with each finished batch's :class:`Rollouts` (for incremental saving).
-    skip: run indices already done (``--resume``); they are not simulated.
-    importance: the old name of ``proposal`` (warns once).
-    method: ``"exact"`` (default): the paper's path integral at every decision (Assumption 1);
+    method: ``"path_integral"`` (default): the paper's path integral at every decision (Assumption 1);
         ``"iterative"`` (or a :class:`saddlepath.Iterative`): the iterated path integrals of games
-        outside it, run once from ``x0`` and then at every decision (docs/iterative.md; the plain
+        outside it, run once from ``x`` and then at every decision (docs/iterative.md; the plain
         estimator, no ``proposal``); ``extra["iterative"]`` records the iteration.
+    engine: the engine's :class:`~saddlepath.EngineOptions`, for the estimator *and* the true system
+        (the Brownian-bridge exit correction, the time step's scheme, ``"float32"`` or ``"float64"``).
+    run: run control, a :class:`~saddlepath.RunOptions` (batch size, progress bar, a callback per
+        finished batch, runs to skip); it changes no number.
     """
-    proposal = proposal_argument(proposal, importance, "simulate")
-    x0 = check_state(game, x0)
-    opts = engine_options(options, bridge=bridge, dtype=dtype)
-    iterative = as_iterative(method)
-    if iterative is not None and not _default_proposal(proposal):
+    x0 = check_state(game, x)
+    opts = engine_options(engine)
+    run = RunOptions() if run is None else run
+    batch, progress, on_batch, skip = run.batch, run.progress, run.on_batch, run.skip
+    other_method = method_sampler(method)  # None: the path integral; else (settings, make its sampler)
+    if other_method is not None and not _default_proposal(proposal):
         raise ValueError("method='iterative' samples the augmented game's own paths: leave proposal out "
                          f"(or None), got {proposal!r}")
     proposal = resolve_proposal(proposal)
     agent, adversary = as_policy(agent, "agent"), as_policy(adversary, "adversary")
     if not game.has_adversary and adversary != Zero():  # nobody to play v: no adversary energy either
         adversary = Zero()
+    if isinstance(samples, str):
+        raise ValueError(f"simulate takes a sample count per decision, got samples={samples!r} (samples='auto' "
+                         "applies to solve)")
     runs, samples = check_count("runs", runs), check_count("samples", samples, minimum=2)
     seed = sprandom.check_seed(seed)
     decision_schedule(decisions, decision_period, game)  # checked before any planning
@@ -121,7 +108,7 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
     t_all = time.perf_counter()
     sampler, plan = None, None
     if todo and (agent.needs_estimate or adversary.needs_estimate):
-        sampler, plan = ((IterativeSampler(x0, iterative, seed), None) if iterative is not None
+        sampler, plan = ((other_method[1](x0, seed), None) if other_method is not None
                          else as_sampler(proposal, game, x0, opts, seed, agent))
     bar = _progress(progress, total=len(todo) * game.steps, desc=f"{game.name}: {len(todo)} runs")
     parts = []
@@ -147,8 +134,8 @@ def simulate(game: Game, x0, runs: int = 100, samples: int = 10_000, seed: int =
                      decision_period=parts[0].extra["decision_period"])
     if plan is not None:
         out.extra["auto"] = plan.describe()
-    if isinstance(sampler, IterativeSampler) and sampler.last is not None:
-        out.extra["iterative"] = sampler.last.describe()
+    if sampler is not None:
+        out.extra.update(sampler.summary())
     if any(p.extra.get("fallbacks") is not None for p in parts):
         out.extra["fallbacks"] = [f for p in parts for f in (p.extra.get("fallbacks") or [0] * p.runs)]
     return out

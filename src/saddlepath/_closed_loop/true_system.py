@@ -1,12 +1,13 @@
-"""The true system a closed loop plays: its held controls, its Euler steps, its exit and its risk.
+"""The true system a closed loop plays: its held controls, its steps, its exit and its risk.
 
-A decision's controls are held until the next decision.  The system moves by Euler–Maruyama
-steps of the grid's ``Δ`` or, where adaptive decisions refine a period, of a dyadic part
-``Δ/2^j`` of a step (down to ``Δ/2^LEVELS``), with the exit rule of the estimator (outside at the
-step's end, or a Brownian-bridge crossing in between).  The noise of a whole step is the one it
-always was (a pure function of the seed, the run and the step); the noise of a part of a step comes
-from the same Brownian path, refined by Lévy's midpoint construction (the increments of the parts
-sum to the step's), so a refined run and an unrefined one see the same Brownian motion.
+A decision's controls are held until the next decision.  The system moves by the engine's steps
+(``EngineOptions.scheme``: Heun's predictor–corrector for the held drift, or Euler–Maruyama) of the
+grid's ``Δ`` or, where adaptive decisions refine a period, of a dyadic part ``Δ/2^j`` of a step
+(down to ``Δ/2^LEVELS``), with the exit rule of the estimator (outside at the step's end, or a
+Brownian-bridge crossing in between).  The noise of a whole step is the one it always was (a pure
+function of the seed, the run and the step); the noise of a part of a step comes from the same
+Brownian path, refined by Lévy's midpoint construction (the increments of the parts sum to the
+step's), so a refined run and an unrefined one see the same Brownian motion.
 
 :func:`first_passage` is the probability that Brownian motion with drift crosses a flat boundary
 within a horizon: the predicted exit probability of a held decision (adaptive decisions, leaks)
@@ -22,7 +23,7 @@ from jax.scipy.special import log_ndtr, ndtr
 
 from .._cache import LRU
 from .._engine import random as sprandom
-from .._engine.options import EngineOptions, dtype_of
+from .._engine.options import EngineOptions, check_scheme, dtype_of
 from .._engine.rollout import bridge_crossing_probability
 from .._estimate.estimates import Estimates
 from ..game import GameParameters, GameStructure
@@ -58,16 +59,18 @@ class TrueSystem:
         self.structure, self.agent, self.adversary = structure, agent, adversary
         self.dtype = dtype_of(opts.dtype)
         self.bridge = opts.bridge and not structure.bridge_is_trivial()
+        self.heun = check_scheme(opts.scheme) == "heun"
         self.controls = jax.jit(self._controls)
         self.risk = jax.jit(self._risk)
         self.step = jax.jit(self._step)
 
     def _drift(self, x, t, u, v, p: GameParameters):
-        """The held drift ``f + G_u u + G_v v`` of each run ``(R, n)``."""
+        """The held drift ``f + G_u u + G_v v`` of each run ``(R, n)`` (``t`` one time or one per run)."""
         s = self.structure
-        f = jax.vmap(s.drift, in_axes=(0, None))(x, t)
-        Gu = jax.vmap(s.g_u, in_axes=(0, None, None))(x, t, p)
-        Gv = jax.vmap(s.g_v, in_axes=(0, None, None))(x, t, p)
+        at = 0 if jnp.ndim(t) else None
+        f = jax.vmap(s.drift, in_axes=(0, at))(x, t)
+        Gu = jax.vmap(s.g_u, in_axes=(0, at, None))(x, t, p)
+        Gv = jax.vmap(s.g_v, in_axes=(0, at, None))(x, t, p)
         return f + jnp.einsum("rnm,rm->rn", Gu, u) + jnp.einsum("rnl,rl->rn", Gv, v)
 
     def _boundary(self, x, t, u, v, p: GameParameters):
@@ -142,10 +145,10 @@ class TrueSystem:
         return eps, jnp.where(whole, u_step, u_part)
 
     def _step(self, x, alive, u, v, noise_rates, k, a, h, run_ids, keys, p: GameParameters):
-        """One Euler step of each live run from fine tick ``a`` of grid step ``k`` over ``h`` ticks
-        (``h = TICKS``: the whole step) with the held controls ``u``, ``v`` (and their Monte Carlo noise
-        energy per unit time, ``noise_rates``): the new state, exits, costs and the step's exit
-        probability."""
+        """One step of each live run from fine tick ``a`` of grid step ``k`` over ``h`` ticks (``h = TICKS``:
+        the whole step) with the held controls ``u``, ``v`` (and their Monte Carlo noise energy per unit
+        time, ``noise_rates``): the new state, exits, costs and the step's exit probability.  The step
+        is the estimator's (``EngineOptions.scheme``): Euler, or Heun's corrector for the held drift."""
         s, dtype = self.structure, self.dtype
         dt = float(s.dt)
         whole = h == TICKS
@@ -153,13 +156,12 @@ class TrueSystem:
         root = jnp.where(whole, jnp.asarray(np.sqrt(dt), dtype), jnp.sqrt(length))
         t = (jnp.asarray(s.t0, dtype) + k.astype(dtype) * jnp.asarray(dt, dtype)
              + a.astype(dtype) * jnp.asarray(dt / TICKS, dtype))
-        f = jax.vmap(s.drift, in_axes=(0, 0))(x, t)
-        Gu = jax.vmap(s.g_u, in_axes=(0, 0, None))(x, t, p)
-        Gv = jax.vmap(s.g_v, in_axes=(0, 0, None))(x, t, p)
+        b = self._drift(x, t, u, v, p)
         Sigma = jax.vmap(s.sigma, in_axes=(0, 0, None))(x, t, p)
         eps, uniform = self._noise(k, a, h, run_ids, keys)
-        x_next = (x + (f + jnp.einsum("rnm,rm->rn", Gu, u) + jnp.einsum("rnl,rl->rn", Gv, v)) * length[:, None]
-                  + jnp.einsum("rnk,rk->rn", Sigma, eps) * root[:, None])
+        x_next = x + b * length[:, None] + jnp.einsum("rnk,rk->rn", Sigma, eps) * root[:, None]
+        if self.heun:
+            x_next = x_next + 0.5 * (self._drift(x_next, t + length, u, v, p) - b) * length[:, None]
         signed_distance = s.safe_set.signed_distance
         dist, grad = jax.vmap(jax.value_and_grad(signed_distance))(x)
         out = ~(jax.vmap(signed_distance)(x_next) > 0)
@@ -167,7 +169,6 @@ class TrueSystem:
             prob = bridge_crossing_probability(dist, jax.vmap(signed_distance)(x_next), grad, jnp.swapaxes(Sigma, 1, 2),
                                                length)
             out = out | (uniform < prob)
-        b = f + jnp.einsum("rnm,rm->rn", Gu, u) + jnp.einsum("rnl,rl->rn", Gv, v)
         grad = jnp.nan_to_num(grad)
         hazard = first_passage(dist, jnp.sum(grad * b, axis=-1),
                                jnp.sum(jnp.einsum("rnk,rn->rk", Sigma, grad) ** 2, axis=-1), length)

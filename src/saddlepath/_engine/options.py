@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["EngineOptions", "batch_limit", "compiler_options", "device_count", "dtype_of", "padded_paths",
-           "placement"]
+__all__ = ["SCHEMES", "EngineOptions", "batch_limit", "check_scheme", "compiler_options", "device_count", "dtype_of",
+           "padded_paths", "placement"]
 
 
 @dataclass(frozen=True)
@@ -19,9 +19,17 @@ class EngineOptions:
     """Static choices of the engine (each distinct value compiles once)."""
 
     bridge: bool = True  #: Brownian-bridge exit correction (False: plain grid check, as in the paper)
+    #: the time step for the game's drift: ``"heun"`` (the stochastic Heun predictor–corrector, the drift
+    #: averaged over the step's two ends: weak order 2 for a constant Σ, which removes the first-order
+    #: bias of a state-dependent drift) or ``"euler"`` (Euler–Maruyama, the drift at the step's start,
+    #: as in the paper).  The same for a drift that does not depend on the state (docs: "The time step")
+    scheme: str = "heun"
     dtype: str = "float32"  #: "float32" or "float64" (the latter enables JAX's x64 mode)
     compaction: bool = True  #: drop exited paths from the working set
-    min_width: int = 128  #: smallest working set per device before compaction stops
+    #: smallest working set per device before compaction stops: each compaction level is one more copy of the
+    #: loop to compile (512 against 128: 22 % less compile time for an estimator of 10⁴ unicycle paths, 9 %
+    #: more time per call; docs: Benchmarks)
+    min_width: int = 512
     shrink: float = 0.5  #: each compaction level keeps this fraction of the previous width
     devices: int | None = None  #: number of local devices to shard over (None: all)
     unroll: int = 1  #: Euler steps per loop iteration (steps past T are masked)
@@ -42,6 +50,19 @@ class EngineOptions:
     #: keeps the blocks; False: a per-path gather and one flat working set.  Results do not depend
     #: on it (tested)
     grouped: bool = True
+    #: the steps' normals pair up into the Brownian path of a grid of twice the step (Lévy's midpoint
+    #: construction, :func:`saddlepath._engine.random.refined_normal_rows`): a game at ``Δ/2`` so refined
+    #: draws the paths of the game at ``Δ`` on a finer grid.  The time-step check sets it; leave it off
+    refined: bool = False
+
+
+SCHEMES = ("heun", "euler")
+
+
+def check_scheme(name: str) -> str:
+    if name not in SCHEMES:
+        raise ValueError(f"EngineOptions.scheme must be one of {SCHEMES}, got {name!r}")
+    return name
 
 
 def dtype_of(name: str):

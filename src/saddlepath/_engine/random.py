@@ -234,6 +234,35 @@ def normal_rows(key, ids, step, noise_dim: int, dtype) -> tuple:
     return tuple(ndtri(to_unit(bits(step_key(key, step, j), ids), dtype)) for j in range(noise_dim))
 
 
+#: the stream of the midpoint normals in :func:`refined_normal_rows` (disjoint from the normals' streams
+#: ``0 … noise_dim − 1`` and the uniforms' ``1000 + …``)
+LEVY_STREAM = 2000
+
+
+def refined_normal_rows(key, ids, step, k0, noise_dim: int, dtype) -> tuple:
+    """The normals of half-step ``step`` of paths that start at half-step ``k0``, from the Brownian path of
+    the steps of twice the length that start there: Lévy's midpoint construction.  Half-steps ``k0 + 2i``
+    and ``k0 + 2i + 1`` split the whole step ``c = k0 // 2 + i`` (whose normal is :func:`normal_rows` ``(key,
+    ids, c)``, ``ε``) with an independent midpoint normal ``z``: ``(ε + z)/√2`` and ``(ε − z)/√2``.  They are
+    i.i.d. standard normals, and their increments sum to the whole step's: a path on the half-step grid
+    and the path of the whole steps see one Brownian motion (common random numbers)."""
+    rel = jnp.asarray(step, jnp.int32) - jnp.asarray(k0, jnp.int32)
+    coarse = jnp.asarray(k0, jnp.int32) // 2 + rel // 2
+    sign = jnp.where(rel % 2 == 1, -1.0, 1.0).astype(dtype)
+    whole = normal_rows(key, ids, coarse, noise_dim, dtype)
+    mid = tuple(ndtri(to_unit(bits(step_key(key, coarse, LEVY_STREAM + j), ids), dtype)) for j in range(noise_dim))
+    r = jnp.asarray(np.sqrt(0.5), dtype)
+    return tuple((e + sign * z) * r for e, z in zip(whole, mid))
+
+
+def step_normal_rows(key, ids, step, k0, noise_dim: int, dtype, refined: bool = False) -> tuple:
+    """The engine's normals of ``step``: :func:`normal_rows`, or with ``refined`` the half-step normals of
+    :func:`refined_normal_rows` (the time-step check's paths)."""
+    if refined:
+        return refined_normal_rows(key, ids, step, k0, noise_dim, dtype)
+    return normal_rows(key, ids, step, noise_dim, dtype)
+
+
 def normals(key, ids, step, noise_dim: int, dtype, axis: int = -1):
     """:func:`normal_rows` stacked on ``axis``."""
     return jnp.stack(normal_rows(key, ids, step, noise_dim, dtype), axis=axis)

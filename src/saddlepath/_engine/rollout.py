@@ -50,7 +50,7 @@ from jax.sharding import Mesh, PartitionSpec
 
 from ..game import GameStructure
 from . import random as sprandom
-from .options import EngineOptions, device_count, dtype_of
+from .options import EngineOptions, check_scheme, device_count, dtype_of
 from .soa import soa_vmap
 
 __all__ = ["RolloutInputs", "RolloutOutput", "build_rollout", "bridge_crossing_probability", "first_step",
@@ -265,6 +265,12 @@ class _PathKernel:
         self.t0, self.dt = float(structure.t0), float(structure.dt)
         self.sqrt_dt = float(np.sqrt(self.dt))
         self.bridge = opts.bridge and not structure.bridge_is_trivial()
+        self.heun = check_scheme(opts.scheme) == "heun"
+        self.refined = bool(opts.refined)
+        # the step's normals are carried (computed at the end of the step before) where more than one value
+        # consumes them: a proposal's drift and weight, or Heun's predictor (its two consumers, the drift
+        # there and the corrected state, would each recompute the normals inside their fusions)
+        self.carry_noise = bool(proposal) or self.heun
         self.sigma_pattern = structure.Sigma.pattern  # the zero pattern of a constant Σ, else None
         self.proposal = proposal
         self.tracking = tracking
@@ -306,13 +312,31 @@ class _PathKernel:
         dV, df = self.augment(x, t, row.astype(self.dtype))
         return dV.astype(self.dtype), None if df is None else df.astype(self.dtype)
 
-    def heun_correction(self, x_next, drift, t, step, inp: RolloutInputs, h):
-        """The stochastic Heun step for the augmentation's drift: its mean over the step's two ends (at the
-        Euler end point ``x_next``, from the next step's row) replaces its value at the start.  Euler's
-        first-order error is large where that drift is steep in space and time (a fitted value's
-        gradient at an exit boundary near ``T``); the game's own drift stays Euler's."""
-        _, end = self.augment_terms(x_next, t + h, step + 1, inp)
-        return (x_next + 0.5 * (end - drift) * h).astype(self.dtype)
+    def drift_at(self, x, t, step, inp: RolloutInputs, heun: bool):
+        """The drift that the Heun corrector averages at ``x`` (n, P), time ``t`` and ``step``: the game's
+        ``f`` plus the augmentation's with ``heun``, else the augmentation's only (None without one)."""
+        extra = self.augment_terms(x, t, step, inp)[1] if self.augment is not None else None
+        if not heun:
+            return extra
+        f = self.drift(x, t).astype(self.dtype)
+        return f if extra is None else f + extra
+
+    def heun_correction(self, x_next, start_drift, t, step, inp: RolloutInputs, h):
+        """The stochastic Heun corrector: the drift's mean over the step's two ends replaces its value at
+        the start, at the predictor ``x_next`` (the Euler end point, with a proposal's push: the
+        Girsanov weights change the noise's law only, so they are exact for any map from noise to
+        path).  Weak order 2 for a constant Σ; Euler's first-order error is large where the drift is
+        steep (a linear drift on a bounded interval: 2 % of J at Δ = 0.01, docs: "The time step")."""
+        end = self.drift_at(x_next, t + h, step + 1, inp, self.heun)
+        half = 0.5 * h
+        # row by row (as the Euler step): a stacked (n, P) difference is written out and read back
+        return jnp.stack([(x_next[i] + (end[i] - start_drift[i]) * half).astype(self.dtype)
+                          for i in range(x_next.shape[0])])
+
+    def normal_rows(self, key, ids, step, k0) -> tuple:
+        """The step's normals, ``noise_dim`` rows (P,): the counter-based stream's, or Lévy's refinement of a
+        grid of twice the step (``EngineOptions.refined``) for paths that start at step ``k0``."""
+        return sprandom.step_normal_rows(key, ids, step, k0, self.noise_dim, self.dtype, self.refined)
 
     def margin(self, x):
         """Margin (and gradient with the bridge) in the engine's dtype: JAX's x64 mode would
@@ -332,7 +356,7 @@ class _PathKernel:
     def euler_maruyama(self, x, t, eps, inp: RolloutInputs, h, sqrt_h, extra_drift=None):
         """The plain step ``x + f Δ + Σ ε √Δ`` for normals ``eps`` (k, P) (``f`` plus ``extra_drift``,
         an augmentation's, where given); also returns the per-path Σ (n, k, P), or None where Σ is
-        constant."""
+        constant, and the drift it used."""
         drift = self.drift(x, t)
         if extra_drift is not None:
             drift = drift + extra_drift
@@ -347,7 +371,7 @@ class _PathKernel:
             sigma_paths = self.sigma(x, t)
             x_next = x + drift * h + _matvec_soa(sigma_paths, eps) * sqrt_h
         # (cast: a no-op unless JAX's x64 mode promotes float32 dynamics or sets to float64)
-        return x_next.astype(self.dtype), sigma_paths
+        return x_next.astype(self.dtype), sigma_paths, drift
 
     def proposal_drift(self, x, t, step, state: PathState, alpha):
         """The proposal's drift ``α`` (k, P) at states ``x`` (n, P), time ``t`` and ``step``: the table's
@@ -411,11 +435,10 @@ class _PathKernel:
     def step(self, step, state: PathState, k0, inp: RolloutInputs):
         """Step ``step`` of every path still running; the new state, the step's normals (k, P)
         and which paths ran it (alive and before T)."""
-        dtype = self.dtype
         t = self.time(step, k0, inp)
         h, sqrt_h = self.step_length(step, k0, inp)
         x, live = state.x, state.alive & (h > 0)
-        if self.proposal:
+        if self.carry_noise:
             # carried from the step before (computed there, after the state): a loop carry is the one
             # value XLA:CPU is sure to materialize, where its fusion would otherwise recompute the
             # normals and the drift in each of their consumers (it drops optimization barriers)
@@ -425,23 +448,28 @@ class _PathKernel:
             # generator separately per output element and vectorizes worse.  The barrier asks for
             # the normals once; XLA:CPU drops it, which costs nothing here (the step is their one
             # consumer), unlike with a proposal (above)
-            eps = jnp.stack(lax.optimization_barrier(sprandom.normal_rows(inp.key, state.ids, step, self.noise_dim,
-                                                                          dtype)))
+            eps = jnp.stack(lax.optimization_barrier(self.normal_rows(inp.key, state.ids, step, k0)))
         extra_cost, extra_drift = self.augment_terms(x, t, step, inp) if self.augment is not None else (None, None)
-        x_next, sigma_paths = self.euler_maruyama(x, t, eps, inp, h, sqrt_h, extra_drift)
-        if extra_drift is not None:
-            x_next = self.heun_correction(x_next, extra_drift, t, step, inp, h)
+        x_next, sigma_paths, drift = self.euler_maruyama(x, t, eps, inp, h, sqrt_h, extra_drift)
         log_lr = state.log_lr
-        if self.proposal:
-            x_next, log_lr = self.girsanov(x_next, state, eps, live, sigma_paths, inp, h, sqrt_h)
+        if self.heun:  # the corrector at the predictor with the proposal's push (heun_correction)
+            if self.proposal:
+                x_next, log_lr = self.girsanov(x_next, state, eps, live, sigma_paths, inp, h, sqrt_h)
+            x_next = self.heun_correction(x_next, drift.astype(self.dtype), t, step, inp, h)
+        else:  # Euler for the game's drift; an augmentation's still gets the corrector (before the push)
+            if extra_drift is not None:
+                x_next = self.heun_correction(x_next, extra_drift, t, step, inp, h)
+            if self.proposal:
+                x_next, log_lr = self.girsanov(x_next, state, eps, live, sigma_paths, inp, h, sqrt_h)
         state_cost = self.state_cost(x, t) if extra_cost is None else self.state_cost(x, t) + extra_cost
         running_cost = state.running_cost + jnp.where(live, state_cost * h, 0.0)
         x_next = lax.optimization_barrier(x_next)
         exits, margin, margin_grad = self.exit_test(state, x_next, sigma_paths, step, inp, h)
         new = state._replace(x=jnp.where(live[None], x_next, x), alive=state.alive & ~(live & exits),
                              running_cost=running_cost, log_lr=log_lr)
-        if self.proposal:  # the next step's normals and drift
-            new = new._replace(eps=jnp.stack(sprandom.normal_rows(inp.key, state.ids, step + 1, self.noise_dim, dtype)))
+        if self.carry_noise:  # the next step's normals (and a proposal's drift)
+            new = new._replace(eps=jnp.stack(self.normal_rows(inp.key, state.ids, step + 1, k0)))
+        if self.proposal:
             new = new._replace(drift=self.proposal_drift(new.x, self.time(step + 1, k0, inp), step + 1, new,
                                                          inp.alpha))
         if self.bridge:
@@ -492,10 +520,11 @@ class _PathKernel:
         weight = weight.astype(dtype) if self.groups else None
         state = PathState(alive=alive, coef=coef, drift=None, eps=None, margin_grad=margin_grad, group=group, ids=ids,
                           log_lr=log_lr, margin=margin, slot=slot, running_cost=running_cost, weight=weight, x=x)
-        if self.proposal:  # the first step's normals and drift (then carried, see step)
-            step = jnp.asarray(start_step, jnp.int32)
-            state = state._replace(eps=jnp.stack(sprandom.normal_rows(inp.key, ids, step, self.noise_dim, dtype)),
-                                   drift=self.proposal_drift(x, self.time(step, step, inp), step, state, inp.alpha))
+        step = jnp.asarray(start_step, jnp.int32)
+        if self.carry_noise:  # the first step's normals (and a proposal's drift), then carried (see step)
+            state = state._replace(eps=jnp.stack(self.normal_rows(inp.key, ids, step, step)))
+        if self.proposal:
+            state = state._replace(drift=self.proposal_drift(x, self.time(step, step, inp), step, state, inp.alpha))
         return state
 
     def compacting_loop(self, state: PathState, start_step, inp: RolloutInputs):

@@ -41,6 +41,10 @@ class Estimates(NamedTuple):
     pareto_k: Any = None  #: the Pareto k̂ of the weights' tail (saddlepath.weights.pareto_k), with ``pareto``
     fallback: Any = None  #: (R,) bool: the run's decision fell back to the plain estimator
     pareto_k_unaware: Any = None  #: the Pareto k̂ of the unaware agent's weights, with ``unaware`` and ``pareto``
+    #: (R, S, k) each path's first-step noise in units of the plain law's increment, with ``noise``
+    eps0: Any = None
+    gain_u: Any = None  #: (R, m, k) the gains of u* = A_u m (``m`` the weighted first-step noise), with ``noise``
+    gain_v: Any = None  #: (R, l, k) the gains of v* = A_v m, with ``noise``
 
     def __getitem__(self, key):
         """A field by name too (``res["u"]`` is ``res.u``), besides by position."""

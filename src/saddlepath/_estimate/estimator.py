@@ -94,7 +94,7 @@ def _estimates(cost, log_lr, exited, valid, eps0, lam, gains: list) -> tuple:
 
 def _estimate_fn(structure: GameStructure, runs: int, samples: int, padded: int, opts: EngineOptions,
                  rollout: Callable, *, n_plain: int, proposal: bool, feedback: Callable | None, per_path: bool,
-                 unaware: bool, gather, tracking: bool = False, pareto: bool = True) -> Callable:
+                 unaware: bool, gather, tracking: bool = False, pareto: bool = True, noise: bool = False) -> Callable:
     """The function an :class:`Estimator` compiles: ``run(packed, alpha) -> Estimates`` (per-run arrays)."""
     dtype = dtype_of(opts.dtype)
     noise_dim = structure.k
@@ -117,7 +117,7 @@ def _estimate_fn(structure: GameStructure, runs: int, samples: int, padded: int,
                                tau=tau, first=first, augment=None if structure.augment is None else p.augment)
         out = rollout(xs, valid, ids, k0, inputs, group, coef)
         # first-step noise in units of the *uncontrolled* increment dw/√h (h the first step's length)
-        eps0 = sprandom.normal_rows(key, ids, k0, noise_dim, dtype)  # noise_dim rows of (padded,)
+        eps0 = sprandom.step_normal_rows(key, ids, k0, k0, noise_dim, dtype, opts.refined)  # noise_dim rows (padded,)
         path_rows = [out.cost, out.log_lr, out.exited.astype(dtype), out.finite.astype(dtype), valid.astype(dtype),
                      *eps0]
         if gather is not None:
@@ -153,6 +153,8 @@ def _estimate_fn(structure: GameStructure, runs: int, samples: int, padded: int,
             ok = valid_rs & finite
             res = res._replace(logw=jnp.where(ok, -cost * (1.0 / p.lam) + log_lr, -jnp.inf), log_lr=log_lr,
                                exited=exited)
+        if noise:  # what a paired comparison of two batches needs (the time-step check)
+            res = res._replace(eps0=eps0, gain_u=A_u, gain_v=A_v)
         if unaware:
             log_xi_u, _, ess_u, _, ((u_u, u_u_se),), _ = _estimates(cost, log_lr, exited, valid_rs, eps0,
                                                                     p.lam_unaware, [A_unaware])
@@ -191,6 +193,9 @@ class Estimator:
     With ``tracking=True`` ``alpha`` holds one tracking table per run, ``(R, N,
     tracking_width(game))`` (:func:`saddlepath._engine.rollout.tracking_drift`): per-run affine feedback
     that is data, so a new plan reuses the compiled estimator.
+    With ``noise=True`` it also returns each path's first-step noise (in the plain law's units) and the
+    gains of u* and v* (``Estimates.eps0``, ``gain_u``, ``gain_v``): the influence of every path on u*,
+    which :mod:`saddlepath._estimate.time_step` pairs across two batches.
     With ``pareto=True`` (the default) it also returns each run's Pareto k̂ of its log weights
     (:func:`saddlepath.weights.pareto_k`; with ``unaware``, of the unaware agent's too): the
     reliability verdict's tail check, a top-k of each run's weights and a small fit.
@@ -206,7 +211,8 @@ class Estimator:
 
     def __init__(self, structure: GameStructure, runs: int, samples: int, opts: EngineOptions,
                  unaware: bool = False, proposal: bool = False, feedback: Callable | None = None,
-                 defensive: float = 0.0, per_path: bool = False, tracking: bool = False, pareto: bool = True):
+                 defensive: float = 0.0, per_path: bool = False, tracking: bool = False, pareto: bool = True,
+                 noise: bool = False):
         self.structure, self.runs, self.samples, self.opts = structure, runs, samples, opts
         self.pareto = bool(pareto)
         if structure.augment is not None and unaware:
@@ -230,7 +236,7 @@ class Estimator:
                                     tracking=tracking, block=block)
             run = _estimate_fn(structure, self.runs_per_call, samples, self.paths, opts, rollout, n_plain=n_plain,
                                proposal=self.proposal, feedback=feedback, per_path=per_path, unaware=self.unaware,
-                               gather=gather, tracking=self.tracking, pareto=self.pareto)
+                               gather=gather, tracking=self.tracking, pareto=self.pareto, noise=bool(noise))
             # all per-call inputs travel as one packed uint32 vector, placed (replicated over the
             # devices) by the jit itself: separate numpy arguments of a multi-device executable each
             # take JAX's slower Python path before the loops start
@@ -393,16 +399,18 @@ class BoundEstimator:
 
 def get_estimator(game: Game, runs: int, samples: int, opts: EngineOptions, unaware: bool = False,
                   proposal: bool = False, feedback: Callable | None = None, defensive: float = 0.0,
-                  per_path: bool = False, tracking: bool = False, pareto: bool = True) -> BoundEstimator:
+                  per_path: bool = False, tracking: bool = False, pareto: bool = True,
+                  noise: bool = False) -> BoundEstimator:
     """The :class:`Estimator` for these settings, compiled once per game *structure* (every game of
     that structure shares it: its numbers are inputs), bound to ``game``'s numbers.  ``pareto``: compute
-    each run's Pareto k̂ (``Estimates.pareto_k``; its cost is measured in docs/results.md)."""
+    each run's Pareto k̂ (``Estimates.pareto_k``; its cost is measured in docs/results.md); ``noise``: each
+    path's first-step noise and the gains (for paired batches)."""
     structure = game.structure
     key = (structure, int(runs), int(samples), opts, bool(unaware), bool(proposal), feedback, float(defensive),
-           bool(per_path), bool(tracking), bool(pareto))
+           bool(per_path), bool(tracking), bool(pareto), bool(noise))
     est = _ESTIMATORS.get(key, lambda: Estimator(structure, runs, samples, opts, unaware=unaware, proposal=proposal,
                                                  feedback=feedback, defensive=defensive, per_path=per_path,
-                                                 tracking=tracking, pareto=pareto))
+                                                 tracking=tracking, pareto=pareto, noise=noise))
     return BoundEstimator(est, game)
 
 

@@ -42,11 +42,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.special import logsumexp
 
+from .._cache import jitted
 from ..weights import DEGENERATE_ESS, pareto_k, pareto_k_samples_needed, pareto_k_threshold
 from .estimates import Estimates
 
@@ -162,16 +162,13 @@ def pool(batches: Sequence[Batch]) -> Batch:
                  batches=sum(b.batches for b in batches), law=batches[0].law)
 
 
-_PARETO_K = jax.jit(pareto_k)
-
-
 def host_pareto_k(logw: np.ndarray) -> float:
     """:func:`~saddlepath.weights.pareto_k` of host log weights (e.g. many batches' together), padded
     with invalid (−inf) entries to a power of two: one compilation per size class, not per size."""
     size = 1 << int(np.ceil(np.log2(max(logw.size, 32))))
     padded = np.full(size, -np.inf, np.float32)
     padded[: logw.size] = np.asarray(logw, np.float32).reshape(-1)
-    return float(_PARETO_K(jnp.asarray(padded)))
+    return float(jitted(pareto_k)(jnp.asarray(padded)))
 
 
 def tail_check(batch: Batch) -> dict:

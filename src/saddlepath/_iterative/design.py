@@ -114,17 +114,17 @@ def box_of(X: np.ndarray, alive: np.ndarray, widen: float = 0.05) -> tuple[np.nd
     return 0.5 * (lo + hi), 1.0 / half
 
 
-def regression_paths(structure: GameStructure, count: int, dtype, bridge: bool) -> callable:
+def regression_paths(structure: GameStructure, count: int, dtype, bridge: bool, heun: bool = True) -> callable:
     """The compiled simulator of ``count`` sample paths of an augmented structure (constant ``Σ``) for the
     regression: ``fn(x0 (n,), k0, table (N, width), sigma (n, k), key, level_of_step (N,) int32) ->
     (X (L, count, n), alive (L, count), cost_before (L, count), cost (count))``: each path's state,
     whether it is still inside, and its cost so far, at the steps ``j`` with ``level_of_step[j] = a ≥ 0``
     (``L = max + 1`` levels), and its whole cost ``S`` (the exit cost ``η`` or ``ψ`` at ``T`` included).
-    Euler–Maruyama steps of ``dx = (f + df) dt + Σ dw`` (stochastic Heun for ``df``) from ``k0`` with the
-    running cost ``V + dV`` (the table's augmentation) and the engine's exit rule (the Brownian-bridge test
-    with ``bridge``)."""
-    key = (structure, int(count), str(np.dtype(dtype)), bool(bridge))
-    return _SIMULATORS.get(key, lambda: _build_regression(structure, int(count), dtype, bool(bridge)))
+    Steps of ``dx = (f + df) dt + Σ dw`` by stochastic Heun (for ``f + df`` with ``heun``, the engine's
+    default scheme; else Euler for ``f`` and Heun for ``df``) from ``k0`` with the running cost ``V + dV``
+    (the table's augmentation) and the engine's exit rule (the Brownian-bridge test with ``bridge``)."""
+    key = (structure, int(count), str(np.dtype(dtype)), bool(bridge), bool(heun))
+    return _SIMULATORS.get(key, lambda: _build_regression(structure, int(count), dtype, bool(bridge), bool(heun)))
 
 
 def regression_traces() -> int:
@@ -135,7 +135,7 @@ def regression_traces() -> int:
 _TRACES = {"count": 0}
 
 
-def _build_regression(structure: GameStructure, count: int, dtype, bridge: bool):
+def _build_regression(structure: GameStructure, count: int, dtype, bridge: bool, heun: bool):
     aug, N, dt = structure.augment, structure.steps, float(structure.dt)
     t0, sqrt_dt = float(structure.t0), float(np.sqrt(dt))
     distance = jax.vmap(jax.value_and_grad(structure.safe_set.signed_distance))
@@ -161,9 +161,12 @@ def _build_regression(structure: GameStructure, count: int, dtype, bridge: bool)
             dV, df = terms(x, t, row)
             kj = jax.random.fold_in(key, j)
             eps = jax.random.normal(kj, (count, structure.k), dtype)
-            nxt = x + (drift(x, t) + df) * dt + eps @ sigma.T * sqrt_dt
-            # the stochastic Heun step for the augmentation's drift (as the engine's _PathKernel.heun_correction)
+            f0 = drift(x, t)
+            nxt = x + (f0 + df) * dt + eps @ sigma.T * sqrt_dt
+            # the stochastic Heun step (as the engine's _PathKernel.heun_correction)
             _, df_end = terms(nxt, t + dt, table[jnp.minimum(j + 1, N - 1)].astype(dtype))
+            if heun:
+                df_end, df = df_end + drift(nxt, t + dt), df + f0
             nxt = nxt + 0.5 * (df_end - df) * dt
             move = alive & (j >= k0)
             cost = cost + jnp.where(move, (V(x, t) + dV) * dt, 0.0)

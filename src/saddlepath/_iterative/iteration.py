@@ -30,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.special import logsumexp
 
-from .._cache import LRU
+from .._cache import LRU, jitted
 from .._engine import random as sprandom
-from .._engine.options import EngineOptions, dtype_of
+from .._engine.options import EngineOptions, check_scheme, dtype_of
 from .._estimate.estimator import Estimator, trace_count
 from ..game import Game, GameParameters, GameStructure
 from .augmentation import ValueAugmentation, form_matrices, sign_split
@@ -179,8 +179,8 @@ class _Fitter:
         self.T, self.tau0 = float(game.T), 0.5 * float(game.dt)
         self.left = np.maximum(float(game.T) - (float(game.t0) + self.knots * float(game.dt)), 0.0)
         self.layer_on = np.zeros(len(self.knots), bool)
-        self.distance = (jax.jit(jax.vmap(jax.value_and_grad(aug.safe_set.signed_distance))) if aug.layers
-                         else None)
+        self.distance = (jitted(jax.vmap(jax.value_and_grad(aug.safe_set.signed_distance)),
+                                key=("distance and gradient", aug.safe_set.key())) if aug.layers else None)
 
     def use_layers(self, reach: float, coords) -> None:
         """Use the layer features at the knots where the noise's width ``σ_b √(T − t)`` is at most ``reach``
@@ -371,14 +371,15 @@ class _Map:
         self.game, self.result, self.x, self.k0 = game, result, x, int(k0)
         self.dtype = np.dtype(dtype_of(opts.dtype))
         bridge = opts.bridge and not result.structure.bridge_is_trivial()
-        self.simulate = regression_paths(result.structure, int(result.settings.paths), self.dtype, bridge)
+        self.simulate = regression_paths(result.structure, int(result.settings.paths), self.dtype, bridge,
+                                         heun=check_scheme(opts.scheme) == "heun")
         words = (replica,) if replica else ()  # (replica 0: the numbers of a single iteration)
         self.key = jax.random.PRNGKey(int(sprandom.seed_key(seed, sprandom.Stream.ITERATIVE_DESIGN, *words)))
         levels = result.fitter.knots[:-1]
         self.level_of_step = np.full(game.steps, -1, np.int32)
         self.level_of_step[levels] = np.arange(len(levels))
         self.sigma = np.asarray(game.parameters(lam=False).Sigma, float)
-        self.psi = jax.jit(jax.vmap(result.structure.psi))
+        self.psi = jitted(jax.vmap(result.structure.psi), key=("terminal cost", result.structure.psi))
         self.lam = result._lin("iteration").lam
 
     def paths(self):

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._closed_loop.samplers import Decisions, Sampler
+from .._closed_loop.samplers import Sampler, SamplerState, register_method
 from ..game import Game
 from .iteration import IterationResult, Iterative, augmented_estimator, iterate
 
@@ -41,7 +41,7 @@ class IterativeSampler(Sampler):
             self.results[key] = iterate(game, np.asarray(self.x0, float), 0, opts, self.settings, self.seed)
         result = self.results[key]
         est = result.bind(augmented_estimator(result.structure, runs, samples, opts), game, result.answer_form)
-        return Decisions(est, runs, samples, False, np.zeros(runs, int), inner=result)
+        return SamplerState(est, runs, samples, False, np.zeros(runs, int), inner=result)
 
     def decide(self, state, x, k0, tau, run_ids, active, key, first=None):
         return state.estimator(x, k0, run_ids, active, key, tau=tau, first=first), state
@@ -56,3 +56,16 @@ class IterativeSampler(Sampler):
     def last(self) -> IterationResult | None:
         """The last iteration this sampler ran (``None`` before its first batch)."""
         return next(reversed(self.results.values()), None)
+
+    def summary(self) -> dict:
+        return {} if self.last is None else dict(iterative=self.last.describe())
+
+
+def _parse(method) -> Iterative | None:
+    """The :class:`Iterative` settings of ``method``, or ``None`` where it is not the iterative method."""
+    if isinstance(method, Iterative):
+        return method
+    return Iterative() if isinstance(method, str) and method == "iterative" else None
+
+
+register_method(_parse, lambda settings, x0, seed: IterativeSampler(x0, settings, seed))

@@ -35,15 +35,15 @@ class IterativeSolution(Solution):
 
 
 def as_iterative(method) -> Iterative | None:
-    """The :class:`Iterative` settings a ``method=`` argument asks for, or ``None`` for the exact path
-    integral (``"exact"``)."""
+    """The :class:`Iterative` settings a ``method=`` argument asks for, or ``None`` for the paper's path
+    integral (``"path_integral"``; ``"exact"`` is its old name)."""
     if isinstance(method, Iterative):
         return method
     if isinstance(method, str) and method == "iterative":
         return Iterative()
-    if isinstance(method, str) and method == "exact":
+    if isinstance(method, str) and method in ("path_integral", "exact"):
         return None
-    raise ValueError(f"method must be 'exact', 'iterative' or a saddlepath.Iterative, got {method!r}")
+    raise ValueError(f"method must be 'path_integral', 'iterative' or a saddlepath.Iterative, got {method!r}")
 
 
 def solve_iterative(game: Game, x: np.ndarray, k0: int, samples: int, opts: EngineOptions, key, seed: int,

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._cache import LRU
+from .._cache import LRU, signed_distance_batch
 from ..game import Game, GameParameters, GameStructure
 from ..importance import TrackingProposal
 from .lbfgs import LINESEARCH_STEPS, MEMORY, lbfgs
@@ -162,15 +162,14 @@ def _plan_one(structure: GameStructure, iterations: int, gtol: float, p, x0, k0,
                 iterations=its, converged=converged, ok=pd & finite)
 
 
-#: the planners by game structure and settings, and the safe sets' batched distance (bounded)
+#: the planners by game structure and settings (bounded)
 _PLANNERS = LRU("planners", 6)
-_DISTANCE = LRU("planner distance", 8)
 
 
 def _distance(structure: GameStructure):
-    """The safe set's signed distance of a batch of states, jitted once per structure (a closed loop
-    checks its re-planned states at every checkpoint)."""
-    return _DISTANCE.get(structure.safe_set.key(), lambda: jax.jit(jax.vmap(structure.safe_set.signed_distance)))
+    """The safe set's signed distance of a batch of states (a closed loop checks its re-planned states at
+    every checkpoint): :func:`saddlepath._cache.signed_distance_batch`."""
+    return signed_distance_batch(structure.safe_set)
 
 
 def _compiled(structure: GameStructure, iterations: int, chunk: int, gtol: float = 0.0):

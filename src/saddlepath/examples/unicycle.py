@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax.numpy as jnp
 import numpy as np
 
+from .._cache import LRU
 from ..drawing import FAILED, SAFE, mark_start
 from ..fastmath import sincos
 from ..game import Game
@@ -18,17 +17,25 @@ UNICYCLE_OUTER = ((-0.5, -0.5), (0.1, 0.1))
 UNICYCLE_OBSTACLES = (((-0.3, -0.4), (-0.2, -0.25)), ((-0.3, -0.15), (-0.1, 0.0)))
 
 
-@functools.lru_cache(maxsize=16)
+#: the drift functions by damping ``k``
+_DRIFTS = LRU("unicycle drifts", 16)
+
+
 def _drift(k: float):
-    """The unicycle's drift for the damping ``k``: one function per ``k``, so that games with the same
-    ``k`` share their compiled kernels (the other parameters are the kernels' inputs)."""
+    """The unicycle's drift for the damping ``k``: one function per ``k`` (kept in a bounded cache of
+    :mod:`saddlepath._cache`), so that games with the same ``k`` share their compiled kernels (the other
+    parameters are the kernels' inputs)."""
 
-    def f(x, t):
-        s, th = x[2], x[3]
-        sin_th, cos_th = sincos(th)  # vectorizable float32 sin/cos (saddlepath.fastmath)
-        return -k * x + jnp.stack([s * cos_th, s * sin_th, jnp.zeros_like(s), jnp.zeros_like(s)])
+    def build():
+        def f(x, t):
+            s, th = x[2], x[3]
+            sin_th, cos_th = sincos(th)  # vectorizable float32 sin/cos (saddlepath.fastmath)
+            return -k * x + jnp.stack([s * cos_th, s * sin_th, jnp.zeros_like(s), jnp.zeros_like(s)])
 
-    return f
+        return f
+
+    return _DRIFTS.get(float(k), build)
+
 
 
 def _distance_cost(x, t):

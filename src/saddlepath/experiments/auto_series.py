@@ -56,7 +56,7 @@ def run_auto_series(s: Settings, store: RunStore, name: str, game, x0, agent: st
         t0 = time.perf_counter()
         ro = run_series(store, f"{name} auto S={S}", game, x0, runs=auto_runs(s), samples=S, seed=s.seed,
                         agent=agent, adversary="saddle", bridge=s.bridge, progress=s.progress, batch=s.batch,
-                        importance=AutoImportance(), report_only=s.report_only, thin=True)
+                        proposal=AutoImportance(), report_only=s.report_only, thin=True)
         ro.extra["wall_seconds"] = time.perf_counter() - t0
         out[f"auto S={S}"] = ro
     return out

@@ -93,12 +93,12 @@ def _closed_loop_settings(s: Settings, case: str, samples: int) -> tuple[int, ob
     :mod:`saddlepath._planning.auto` with the settings its stored series were played with,
     :data:`~saddlepath._planning.auto.AUTO_V1`; ``plain`` for the plain estimator)."""
     if not case.startswith("unicycle"):
-        return samples, False
+        return samples, None
     over = s.overrides or {}
     mode = str(over.get("unicycle_importance", "auto")).lower()
     if mode not in ("auto", "plain"):
         raise ValueError(f"--set unicycle_importance must be auto or plain, got {mode!r}")
-    return int(over.get("unicycle_samples", 300)), AUTO_V1 if mode == "auto" else False
+    return int(over.get("unicycle_samples", 300)), AUTO_V1 if mode == "auto" else None
 
 
 def _case(s: Settings, store: RunStore, case: str, targets, runs: int, samples: int) -> dict:
@@ -121,7 +121,7 @@ def _case(s: Settings, store: RunStore, case: str, targets, runs: int, samples: 
         if closed_loop and not (s.report_only and not store.done(series)):  # a report leaves out series not begun
             ro = run_series(store, series, g, x0, runs=runs, samples=cl_samples, seed=s.seed,
                             bridge=s.bridge, progress=s.progress, batch=s.batch, report_only=s.report_only,
-                            importance=importance, thin=bool(importance))
+                            proposal=importance, thin=bool(importance))
             summ = series_summary(ro)
             lo, hi = ro.ci
             row.update(closed_loop=dict(failure_probability=ro.failure_probability, ci=[lo, hi], runs=ro.runs,

@@ -11,9 +11,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .. import __version__, plotting
+from .. import plotting
 from .._checks import check_count
 from .._engine import random as sprandom
+from .._version import __version__
 from .ray_runner import RayOptions, require_ray
 
 

@@ -98,7 +98,7 @@ def is_exp2(s: Settings) -> dict:
     for S in is_samples:
         series[f"importance S={S}"] = run_series(store, f"importance S={S}", game, UNICYCLE_X0, runs=runs, samples=S,
                                                  seed=s.seed, bridge=s.bridge, progress=s.progress,
-                                                 batch=max(s.batch, 100), importance=warm, report_only=s.report_only)
+                                                 batch=max(s.batch, 100), proposal=warm, report_only=s.report_only)
     tracking = None
     if tracking_samples:
         # one state-feedback law for every decision of every run: minimum-action path from the start + LQR
@@ -107,7 +107,7 @@ def is_exp2(s: Settings) -> dict:
     for S in tracking_samples:
         series[f"tracking S={S}"] = run_series(store, f"tracking S={S}", game, UNICYCLE_X0, runs=runs, samples=S,
                                                seed=s.seed, bridge=s.bridge, progress=s.progress,
-                                               batch=s.batch, importance=tracking,
+                                               batch=s.batch, proposal=tracking,
                                                report_only=s.report_only)
     ref_store = _reference_store(Path(ref_dir) if ref_dir else None)
     if ref_store is not None and all(ref_store.done(f"exp2_aware {k}") for k in auto_labels(s)):

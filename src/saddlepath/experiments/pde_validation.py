@@ -34,9 +34,11 @@ matplotlib.use("Agg")  # the figures are written to files
 
 import matplotlib.pyplot as plt  # noqa: E402
 
-from .. import __version__, pde  # noqa: E402
+from .. import pde  # noqa: E402
+from .._api import solve  # noqa: E402
 from .._closed_loop.simulate import simulate as simulate_closed_loop  # noqa: E402
-from .._estimate.plain import solve as mc_solve  # noqa: E402
+from .._engine.options import EngineOptions  # noqa: E402
+from .._version import __version__  # noqa: E402
 from ..examples import pursuit_evasion  # noqa: E402
 from ..game import Game  # noqa: E402
 
@@ -315,7 +317,8 @@ def _compare_state(game: Game, fine, coarse, x: np.ndarray, t: float, samples: i
                pde_error=dict(xi=err["xi"], value=err["value"], u=err["u"].tolist()))
     for bridge in (True, False):
         t1 = time.perf_counter()
-        s = mc_solve(game, x, t, samples=samples, seed=seed, bridge=bridge)
+        s = solve(game, x, t, samples=samples, seed=seed, proposal=None, time_step=False,
+                  engine=EngineOptions(bridge=bridge))
         el = time.perf_counter() - t1
         z = dict(xi=(s.xi - ref["xi"]) / s.xi_stderr, value=(s.value - ref["value"]) / s.value_stderr,
                  u=((s.u - ref["u"]) / s.u_stderr).tolist())

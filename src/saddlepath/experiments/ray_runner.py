@@ -26,7 +26,9 @@ from dataclasses import dataclass
 from tqdm.auto import tqdm
 
 from .._cache import LRU
+from .._closed_loop.run_options import RunOptions
 from .._closed_loop.simulate import Rollouts, simulate
+from .._engine.options import EngineOptions
 from ..game import Game
 
 __all__ = ["RayOptions", "require_ray", "connect", "simulate_on_ray", "KILL_MARKER_ENV"]
@@ -119,8 +121,9 @@ def _run_batch(key: str, blob: bytes, skip: list[int]) -> Rollouts:
     spec = _series(key, blob)
     parts: list[Rollouts] = []
     simulate(spec["game"], spec["x0"], runs=spec["runs"], samples=spec["samples"], seed=spec["seed"],
-             agent=spec["agent"], adversary=spec["adversary"], bridge=spec["bridge"], batch=spec["batch"],
-             proposal=spec["importance"], progress=False, on_batch=parts.append, skip=skip)
+             agent=spec["agent"], adversary=spec["adversary"], engine=EngineOptions(bridge=spec["bridge"]),
+             proposal=spec["proposal"], run=RunOptions(batch=spec["batch"], progress=False, on_batch=parts.append,
+                                                       skip=skip))
     if len(parts) != 1:
         raise RuntimeError(f"a Ray task simulated {len(parts)} batches instead of one")
     return parts[0]
@@ -151,7 +154,7 @@ def _pickled(spec: dict) -> bytes:
 
 
 def simulate_on_ray(options: RayOptions, game: Game, x0, *, runs: int, samples: int, seed: int, agent, adversary,
-                    bridge: bool, batch: int, importance, skip: Sequence[int] = (), on_batch: Callable | None = None,
+                    bridge: bool, batch: int, proposal, skip: Sequence[int] = (), on_batch: Callable | None = None,
                     progress: bool = True) -> None:
     """Simulate the runs of one series not in ``skip`` as Ray tasks, one per batch of run indices
     (the batches of :func:`~saddlepath._closed_loop.simulate.simulate`), calling ``on_batch`` with each
@@ -159,15 +162,16 @@ def simulate_on_ray(options: RayOptions, game: Game, x0, *, runs: int, samples: 
     runs, batch = int(runs), int(batch)
     skip = set(int(r) for r in skip)
     # check the arguments here (simulating nothing) before sending them anywhere
-    simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary, bridge=bridge,
-             batch=batch, proposal=importance, progress=False, skip=range(runs))
+    simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary,
+             engine=EngineOptions(bridge=bridge), proposal=proposal,
+             run=RunOptions(batch=batch, progress=False, skip=range(runs)))
     blocks = [[r for r in range(start, min(start + batch, runs)) if r not in skip] for start in range(0, runs, batch)]
     blocks = [b for b in blocks if b]
     if not blocks:
         return
     ray = connect(options)
     spec = dict(game=game, x0=x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary,
-                bridge=bridge, batch=batch, importance=importance)
+                bridge=bridge, batch=batch, proposal=proposal)
     blob = _pickled(spec)
     key = hashlib.sha256(blob).hexdigest()
     blob_ref = ray.put(blob)

@@ -19,8 +19,10 @@ import os
 import zlib
 from pathlib import Path
 
+from .._closed_loop.run_options import RunOptions
 from .._closed_loop.simulate import Rollouts, resolve_proposal, simulate
 from .._engine import random as sprandom
+from .._engine.options import EngineOptions
 from ..game import Game
 from ..policies import as_policy
 from .ray_runner import RayOptions, simulate_on_ray
@@ -176,7 +178,7 @@ class RunStore:
 
 def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, samples: int, seed: int,
                agent="saddle", adversary="saddle", bridge: bool = True, progress: bool = True,
-               batch: int = 10, importance=False, report_only: bool = False,
+               batch: int = 10, proposal=None, report_only: bool = False,
                ray: RayOptions | None = None, thin: bool = False) -> Rollouts:
     """Simulate (or resume) one series of runs and return it rebuilt from the store.
 
@@ -188,11 +190,12 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
     stored runs are the same.  ``thin=True`` stores the runs without their paths and with each
     decision's ESS rounded to an integer (for series no figure draws: the path is most of a record,
     and the ESS's decimals most of the rest)."""
-    warm = resolve_proposal(importance)
+    warm = resolve_proposal(proposal)
+    # (the stored key is still "importance": the committed stores' runs must keep matching)
     meta = dict(game=game.describe(), x0=[float(v) for v in x0], samples=int(samples), seed=int(seed),
                 agent=as_policy(agent, "agent").name, adversary=as_policy(adversary, "adversary").name,
                 bridge=bool(bridge), importance=False if warm is None else warm.describe(),
-                generator=sprandom.GENERATOR)
+                generator=sprandom.GENERATOR, scheme=EngineOptions().scheme)
     done = store.done(series)
     if report_only:
         if not any(r < runs for r in done):
@@ -201,7 +204,7 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
         # the settings must match; a series stored whole, which gains no run, may come from an older
         # generator (its runs are rebuilt as they are: nothing is mixed)
         complete = all(r in done for r in range(runs))
-        store.check_meta(series, meta, ignore=("generator",) if complete else ())
+        store.check_meta(series, meta, ignore=("generator", "scheme") if complete else ())
 
         def on_batch(part: Rollouts):
             recs = part.run_records()
@@ -218,11 +221,12 @@ def run_series(store: RunStore, series: str, game: Game, x0, *, runs: int, sampl
         ray = ray if ray is not None else store.ray
         if len(skip) < runs and ray is not None:
             simulate_on_ray(ray, game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary,
-                            bridge=bridge, batch=batch, importance=warm, skip=skip, on_batch=on_batch,
+                            bridge=bridge, batch=batch, proposal=warm, skip=skip, on_batch=on_batch,
                             progress=progress)
         elif len(skip) < runs:
             simulate(game, x0, runs=runs, samples=samples, seed=seed, agent=agent, adversary=adversary,
-                     bridge=bridge, progress=progress, batch=batch, on_batch=on_batch, skip=skip, proposal=warm)
+                     engine=EngineOptions(bridge=bridge), proposal=warm,
+                     run=RunOptions(batch=batch, progress=progress, on_batch=on_batch, skip=skip))
     stored = store.done(series)
     # a record may lack its trajectory: the committed stores keep none where no figure draws the paths;
     # the start state stands in for it (no result is computed from trajectories)

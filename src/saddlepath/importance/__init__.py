@@ -9,7 +9,7 @@ falls below its ``min_ess`` is reported and (by default) replaced by the plain e
 
 * :mod:`~saddlepath.importance.proposals` — :class:`OpenLoop`, :class:`FeedbackProposal`, :class:`TrackingProposal`
   (and the base :class:`Proposal` to write your own);
-* :mod:`~saddlepath.importance.solve` — :func:`solve_with_proposal`, one estimate;
+* :mod:`~saddlepath.importance.solve` — :func:`~saddlepath.importance.solve.proposal_estimate`, one estimate;
 * :mod:`~saddlepath.importance.replay` — :func:`path_moments`, the replay kernel;
 * :mod:`~saddlepath.importance.warm_start` — :class:`WarmStart`, proposals learnt along a closed loop;
 * :mod:`~saddlepath.importance.fallback` — the fallback to the plain estimator.
@@ -32,7 +32,6 @@ from .proposals import (
     pack_tracking,
 )
 from .replay import ReplayKernel, path_moments, replay_kernel
-from .solve import solve_with_proposal
 from .warm_start import WarmStart
 
 __all__ = [
@@ -43,7 +42,6 @@ __all__ = [
     "pack_tracking",
     "as_proposal",
     "check_feedback",
-    "solve_with_proposal",
     "WarmStart",
     "WarmState",
     "path_moments",

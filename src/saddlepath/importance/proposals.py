@@ -27,11 +27,12 @@ import numpy as np
 
 from .._engine.options import EngineOptions
 from .._engine.rollout import tracking_drift, tracking_width
+from .._estimate.time_step import refined_rows
 from ..game import Game
 from ..weights import DEGENERATE_ESS
 
-__all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "TrackingProposal", "pack_tracking", "as_proposal",
-           "check_feedback", "WarmState"]
+__all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "TrackingProposal", "RefinedProposal", "pack_tracking",
+           "as_proposal", "check_feedback", "WarmState"]
 
 
 class Proposal:
@@ -220,6 +221,33 @@ class TrackingProposal(Proposal):
         row = np.concatenate([self.alpha[t_index], self.gains[t_index].reshape(-1), self.nominal[t_index]])
         x = np.asarray(x, float)
         return np.asarray(tracking_drift(row[:, None], x[:, None], self.alpha.shape[1], x.shape[0]))[:, 0]
+
+
+@dataclass(frozen=True, eq=False)
+class RefinedProposal(Proposal):
+    """A proposal of a game at ``Δ`` used on the grid of ``Δ/2`` (the time-step check,
+    :mod:`saddlepath._estimate.time_step`): each half-step reads the table row of the whole step it halves,
+    and a state feedback is evaluated as it is (the sampled law is a proposal like any other: the weights
+    stay exact)."""
+
+    base: Proposal
+    coarse: Game  #: the game at ``Δ`` whose tables ``base`` holds
+    k0: int  #: the whole step the paths start at (on the coarse grid)
+
+    def __post_init__(self):
+        for name in ("min_ess", "fallback", "defensive"):
+            object.__setattr__(self, name, getattr(self.base, name))
+
+    @property
+    def feedback(self):  # type: ignore[override]
+        return self.base.feedback
+
+    @property
+    def tracking(self) -> bool:  # type: ignore[override]
+        return self.base.tracking
+
+    def sequence(self, game: Game, k0: int) -> np.ndarray:
+        return np.asarray(self.base.sequence(self.coarse, self.k0))[refined_rows(self.k0, k0, game.steps)]
 
 
 @dataclass

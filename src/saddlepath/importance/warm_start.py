@@ -37,6 +37,10 @@ from .replay import path_moments
 __all__ = ["WarmStart"]
 
 
+#: the defensive share of a closed loop's default warm start (``proposal="warm"``)
+DEFAULT_DEFENSIVE = 0.1
+
+
 class WarmStart:
     """Open-loop proposals carried from decision to decision (iterative path integral).
 
@@ -249,8 +253,10 @@ class WarmStart:
         best_ess, step, history, plain = np.full(state.runs, -np.inf), np.ones(state.runs), [], []
         for it in range(int(iterations)):
             key_it = sprandom.derive_key(int(key), stream, it)
+            logw, log_lr = self._batch_weights(state, x, k0, run_ids, active, key_it, a, samples)
             mom = path_moments(state.game, x, k0, run_ids, active, key_it, a, samples, state.opts, self.replay,
-                               defensive=self.defensive, feedback=self.feedback, tracking=self.tracking)
+                               logw=logw, log_lr=log_lr, defensive=self.defensive, feedback=self.feedback,
+                               tracking=self.tracking)
             ess = np.nan_to_num(np.asarray(mom["ess"], float), nan=-np.inf)
             history.append(ess)
             plain.append(np.asarray(mom["ess_plain"], float))
@@ -263,6 +269,16 @@ class WarmStart:
         empty = np.zeros((0, state.runs))
         return (dataclasses.replace(state, alpha=best), np.stack(history) if history else empty,
                 np.stack(plain) if plain else empty)
+
+    def _batch_weights(self, state: WarmState, x, k0: int, run_ids, active, key, alpha, samples: int):
+        """One run's per-path ``(logw, log_lr)`` from the estimator that ``solve``'s proposal batches use (the
+        same paths as the replay kernel's own weights: one compiled program fewer), else ``(None, None)``."""
+        if state.runs != 1:
+            return None, None
+        est = get_estimator(state.game, 1, int(samples), state.opts, proposal=True, feedback=self.feedback,
+                            defensive=float(self.defensive), tracking=self.tracking, per_path=True, noise=True)
+        res = est(x, k0, run_ids, active, key, jnp.asarray(alpha, dtype_of(state.opts.dtype))).host()
+        return res.logw, res.log_lr
 
     # ------------------------------------------------------------ one decision
     def decide(self, state: WarmState, x, k0: int, run_ids, active, key, tau: float = 0.0,

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from .._cache import signed_distance_batch
 from ..sets import SafeSet
 
 __all__ = ["Grid", "build_grid", "Stencils", "build_stencils"]
@@ -193,17 +194,13 @@ class Grid:
         return ext
 
 
-def _sdf_fn(safe_set: SafeSet):
-    return jax.jit(jax.vmap(safe_set.signed_distance))
-
-
 def signed_distance(safe_set: SafeSet, X: np.ndarray) -> np.ndarray:
     """The safe set's signed distance at the points ``X (P, n)``, in float64."""
     X = np.asarray(X, dtype=float)
     if X.shape[0] == 0:
         return np.zeros(0)
     with jax.enable_x64(True):
-        out = np.asarray(_sdf_fn(safe_set)(jnp.asarray(X, jnp.float64)), dtype=float)
+        out = np.asarray(signed_distance_batch(safe_set)(jnp.asarray(X, jnp.float64)), dtype=float)
     return out
 
 
@@ -217,7 +214,7 @@ def _crossings(safe_set: SafeSet, xa: np.ndarray, xb: np.ndarray, iters: int = 6
     lo = np.zeros(xa.shape[0])
     hi = np.ones(xa.shape[0])
     with jax.enable_x64(True):
-        f = _sdf_fn(safe_set)
+        f = signed_distance_batch(safe_set)
         xa_j, d_j = jnp.asarray(xa, jnp.float64), jnp.asarray(xb - xa, jnp.float64)
         for _ in range(iters):
             mid = 0.5 * (lo + hi)

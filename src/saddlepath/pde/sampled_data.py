@@ -35,7 +35,7 @@ from functools import lru_cache, partial
 import numpy as np
 from scipy.special import ndtr
 
-from ..examples.interval import interval_params, interval_saddle_drift, interval_xi
+from .._interval import interval_params, interval_saddle_drift, interval_xi
 from ..game import Game
 from ..sets import Box
 from .evaluate import functions_of

@@ -297,7 +297,7 @@ def _prepare(game: Game, bounds, shape, time_steps, boundary, far_field):
 # ------------------------------------------------------------------ public
 def solve(game: Game, bounds, shape, *, time_steps: int | None = None, scheme: str = "cn", rannacher: int = 2,
           boundary: str = "shortley-weller", far_field: str = "neumann", far_value: Any = None,
-          time_dependent: bool | None = None, drift_scheme: str = "upwind", store_every: int | None = None,
+          time_dependent: bool | None = None, drift_scheme: str = "hybrid", store_every: int | None = None,
           store_bytes: float = DEFAULT_STORE_BYTES) -> GridSolution:
     """Solve the linear PDE (15) for ``ξ`` on a grid (a reference for the path-integral estimates).
 
@@ -309,10 +309,11 @@ def solve(game: Game, bounds, shape, *, time_steps: int | None = None, scheme: s
     is discretized on the tensor grid of ``shape`` nodes over the box
     ``bounds``, with ``λ = game.lam``:
 
-    * **space**: the drift is upwinded (one-sided differences in the
-      direction of ``f``: first order where ``f ≠ 0``; ``drift_scheme="hybrid"``
-      uses the second-order central difference wherever the cell Péclet number
-      is at most 1, which keeps the scheme monotone); the diagonal of
+    * **space**: the drift takes the second-order central difference wherever
+      the cell Péclet number is at most 1, which keeps the scheme monotone, and
+      is upwinded elsewhere (``drift_scheme="hybrid"``, the default; ``"upwind"``
+      upwinds it everywhere: first order where ``f ≠ 0``, 0.8 % off in ``J`` at
+      801 nodes on a 1-D game with a linear drift, docs: PDE references); the diagonal of
       ``Σ Σᵀ`` uses the three-point second difference and its off-diagonal
       entries the four-point central cross difference (second order);
     * **boundary of the safe set**: with ``boundary="shortley-weller"`` every
@@ -431,8 +432,10 @@ def failure_probability(game: Game, bounds, shape, policy: Policy = "saddle", *,
         −∂_t P = (f + G_u u + G_v v)ᵀ ∂_x P + ½ Tr(Σ Σᵀ ∂²_x P),
         P = 1 outside the safe set,      P(·, T) = 0,
 
-    with the discretization of :func:`solve` (upwinded closed-loop drift,
-    Shortley--Weller boundary, far field, Crank--Nicolson/Rannacher).
+    with the discretization of :func:`solve` (Shortley--Weller boundary, far field, Crank--Nicolson/Rannacher),
+    the closed-loop drift upwinded by default: a policy read off a grid is rough near the walls, where
+    central differences (``drift_scheme="hybrid"``, :func:`solve`'s default) moved the cross-axes game's
+    failure probability by 7 % on 31² nodes and converged no faster.
 
     Parameters
     ----------
