@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from saddlepath._engine.options import EngineOptions
-from saddlepath._engine.rollout import tracking_width
+from saddlepath._engine.paths import tracking_width
 from saddlepath._estimate.estimator import Estimator
 from saddlepath.examples.unicycle import unicycle
 from saddlepath.sets import Box

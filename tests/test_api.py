@@ -199,3 +199,30 @@ def test_game_numbers_are_unpacked_once_per_call(monkeypatch):
 def test_names_say_what_they_are():
     assert sp.SamplerState is sp._closed_loop.samplers.Decisions  # the old name, kept as an alias
     assert re.search(r"path_integral", inspect.signature(sp.simulate).parameters["method"].default)
+    import importlib.util
+
+    # "rollouts" are the closed loop's outcomes (sp.Rollouts); the engine's open-loop paths are "paths"
+    assert importlib.util.find_spec("saddlepath._engine.paths") is not None
+    assert importlib.util.find_spec("saddlepath._engine.rollout") is None
+
+
+def test_extension_points_are_abstract_bases():
+    """The classes users subclass refuse a subclass without their required methods (docs/extending.md)."""
+    from saddlepath._closed_loop.samplers import Sampler
+    from saddlepath.game import Augmentation
+    from saddlepath.importance import Proposal
+    from saddlepath.policies import Policy
+    from saddlepath.sets import SafeSet
+
+    for base in (SafeSet, Policy, Proposal, Sampler, Augmentation):
+        assert inspect.isabstract(base), base
+        with pytest.raises(TypeError, match="abstract"):
+            type("Incomplete", (base,), {})()
+
+    class Slab(SafeSet):
+        coords = frozenset({0})
+
+        def signed_distance(self, x):
+            return 1.0 - abs(x[0])
+
+    assert Slab().contains([0.5]) and not Slab().contains([1.5])

@@ -442,7 +442,7 @@ def test_grouped_working_set_does_not_change_results(pursuit_game, runs, samples
     back to the gather) where runs straddle devices.  Per-run tables differ, so a wrong group's row
     would show."""
     from saddlepath._engine.options import EngineOptions, device_count
-    from saddlepath._engine.rollout import group_block
+    from saddlepath._engine.paths import group_block
     from saddlepath._estimate.estimator import Estimator
 
     g = pursuit_game
@@ -499,7 +499,7 @@ def test_sub_batches_skip_inactive_runs(pursuit_game):
 
 
 def test_group_block_layouts():
-    from saddlepath._engine.rollout import group_block
+    from saddlepath._engine.paths import group_block
 
     assert group_block(4, 300, 1200, 2) == 300  # two runs per device
     assert group_block(1, 600, 600, 2) == 300  # one run over both devices
@@ -535,7 +535,7 @@ def test_rollout_sums_do_not_depend_on_count_every(pursuit_game):
     """The per-step sums of the cross-entropy update: a masked step past T adds nothing (it used
     to be able to overwrite step N − 1's sums with zeros)."""
     from saddlepath._engine.options import EngineOptions
-    from saddlepath._engine.rollout import RolloutInputs, build_rollout
+    from saddlepath._engine.paths import PathInputs, build_paths
 
     g = pursuit_game
     P = 512
@@ -544,11 +544,11 @@ def test_rollout_sums_do_not_depend_on_count_every(pursuit_game):
     group = (ids % 2).astype(np.int32)
     alpha = jnp.full((2, g.steps, g.k), 0.3, jnp.float32)
     out = []
-    inputs = RolloutInputs(key=np.uint32(5), alpha=alpha, eta=jnp.float32(g.eta),
+    inputs = PathInputs(key=np.uint32(5), alpha=alpha, eta=jnp.float32(g.eta),
                            sigma=jnp.asarray(g.parameters().Sigma, jnp.float32), tau=jnp.float32(0.0),
                            first=jnp.float32(g.dt))
     for every in (1, 8):
-        fn = build_rollout(g.structure, P, EngineOptions(count_every=every, devices=1), proposal=True, accumulate=2)
+        fn = build_paths(g.structure, P, EngineOptions(count_every=every, devices=1), proposal=True, accumulate=2)
         run = jax.jit(lambda *a, fn=fn: (lambda r: (r.cost, r.sums))(fn(*a)))
         out.append(run(x, np.ones(P, bool), ids, g.steps - 13, inputs, group, np.ones(P, np.float32),
                        np.ones(P, np.float32)))
@@ -560,7 +560,7 @@ def test_rollout_sums_do_not_depend_on_count_every(pursuit_game):
 
 def test_alive_first_is_the_stable_partition():
     """The O(P) compaction order equals ``argsort(~alive, stable=True)[:width]`` (the sort it replaced)."""
-    from saddlepath._engine.rollout import _alive_first
+    from saddlepath._engine.paths import _alive_first
 
     rng = np.random.default_rng(3)
     for P, p, width in [(1, 0.5, 1), (7, 0.0, 3), (7, 1.0, 4), (500, 0.3, 250), (513, 0.9, 256)]:

@@ -244,6 +244,6 @@ def test_every_module_has_a_layer():
 def test_layer_check_catches_a_planted_edge():
     from saddlepath._layers import layer_of
 
-    assert layer_of("saddlepath._engine.rollout") < layer_of("saddlepath._closed_loop.simulate")
+    assert layer_of("saddlepath._engine.paths") < layer_of("saddlepath._closed_loop.simulate")
     assert layer_of("saddlepath.pde.solver") > layer_of("saddlepath.game")
     assert layer_of("saddlepath.examples.interval") > layer_of("saddlepath.pde.sampled_data")

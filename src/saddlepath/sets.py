@@ -19,6 +19,7 @@ distance elsewhere.
 
 from __future__ import annotations
 
+import abc
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -76,11 +77,15 @@ def _rows(a):
     return [a[i] for i in range(a.shape[0])]
 
 
-class SafeSet:
-    """Base class: an open set of states with a signed distance (positive inside)."""
+class SafeSet(abc.ABC):
+    """Base class: an open set of states with a signed distance (positive inside).
 
-    def signed_distance(self, x: jnp.ndarray) -> jnp.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    A subclass gives :meth:`signed_distance` and :attr:`coords`; it may override :meth:`margin` (a cheaper
+    sign) and :meth:`key` (what equal sets share, so that compiled kernels are reused)."""
+
+    @abc.abstractmethod
+    def signed_distance(self, x: jnp.ndarray) -> jnp.ndarray:
+        """The signed distance of one state ``x`` to the boundary: positive inside, written with ``jax.numpy``."""
 
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         return self.signed_distance(x)
@@ -103,9 +108,9 @@ class SafeSet:
         return bool(self.signed_distance(jnp.asarray(x)) > 0)
 
     @property
+    @abc.abstractmethod
     def coords(self) -> frozenset[int]:
         """State coordinates the set depends on."""
-        raise NotImplementedError  # pragma: no cover
 
     def bounds(self) -> dict[int, tuple[float, float]]:
         """Finite coordinate bounds of a bounded part of the set, where known.

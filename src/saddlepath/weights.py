@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._engine.rollout import tracking_drift
+from ._engine.paths import tracking_drift
 from .game import GameStructure
 
 __all__ = ["DEGENERATE_ESS", "weighted_stats", "weighted_probability", "defensive_count", "mixture_coef",
@@ -162,7 +162,7 @@ def first_step_drift(alpha, k0, x, t, feedback: Callable | None, steps: int, dty
     """Each run's proposal drift on the decision's first step, ``α⁰ = α[k0] (+ α_fb(x, t))``.
 
     ``alpha (R, steps, noise_dim)`` absolute-indexed, ``x (R, n)``; returns ``(R, noise_dim)``.
-    With ``tracking`` the rows are tracking tables (:func:`saddlepath._engine.rollout.tracking_drift`)."""
+    With ``tracking`` the rows are tracking tables (:func:`saddlepath._engine.paths.tracking_drift`)."""
     a0 = alpha[:, jnp.minimum(k0, steps - 1)].astype(dtype)
     if tracking:
         n = x.shape[-1]

@@ -24,7 +24,7 @@ from jax.scipy.special import log_ndtr, ndtr
 from .._cache import LRU
 from .._engine import random as sprandom
 from .._engine.options import EngineOptions, check_scheme, dtype_of
-from .._engine.rollout import bridge_crossing_probability
+from .._engine.paths import bridge_crossing_probability
 from .._estimate.estimates import Estimates
 from ..game import GameParameters, GameStructure
 from ..policies import Player, Policy

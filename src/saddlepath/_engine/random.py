@@ -1,4 +1,4 @@
-"""Counter-based random numbers for the rollout engine.
+"""Counter-based random numbers for the path engine.
 
 Every number is a pure function of ``(key, path id, step, stream)``: a path's
 noise does not depend on how the batch is split across devices, on which paths

@@ -37,7 +37,7 @@ from .._engine.options import (
     padded_paths,
     placement,
 )
-from .._engine.rollout import RolloutInputs, build_rollout, first_step, group_block, step_lengths, tracking_width
+from .._engine.paths import PathInputs, build_paths, first_step, group_block, step_lengths, tracking_width
 from ..game import Game, GameStructure
 from ..weights import (
     batch_paths,
@@ -113,7 +113,7 @@ def _estimate_fn(structure: GameStructure, runs: int, samples: int, padded: int,
         first = first_step(first, k0, tau, structure, dtype)
         xs, ids, valid, group = batch_paths(x, run_ids, active, samples, padded)
         coef = mixture_coef(samples, n_plain, runs, padded, dtype) if proposal else None
-        inputs = RolloutInputs(key=key, alpha=alpha, eta=p.eta, sigma=p.Sigma if structure.Sigma.constant else None,
+        inputs = PathInputs(key=key, alpha=alpha, eta=p.eta, sigma=p.Sigma if structure.Sigma.constant else None,
                                tau=tau, first=first, augment=None if structure.augment is None else p.augment)
         out = rollout(xs, valid, ids, k0, inputs, group, coef)
         # first-step noise in units of the *uncontrolled* increment dw/√h (h the first step's length)
@@ -191,7 +191,7 @@ class Estimator:
     for invalid or non-finite paths) and ``exited`` flag, ``(R, samples)``: what
     :func:`saddlepath.calibrate_eta` reweights in ``η``.
     With ``tracking=True`` ``alpha`` holds one tracking table per run, ``(R, N,
-    tracking_width(game))`` (:func:`saddlepath._engine.rollout.tracking_drift`): per-run affine feedback
+    tracking_width(game))`` (:func:`saddlepath._engine.paths.tracking_drift`): per-run affine feedback
     that is data, so a new plan reuses the compiled estimator.
     With ``noise=True`` it also returns each path's first-step noise (in the plain law's units) and the
     gains of u* and v* (``Estimates.eps0``, ``gain_u``, ``gain_v``): the influence of every path on u*,
@@ -206,7 +206,7 @@ class Estimator:
     from one big call; such a call returns host (NumPy) arrays, joined there.  Where the active
     runs fit in fewer calls, only those are made, on the active runs packed first
     (:func:`_packing`).  A proposal estimator whose runs lie in equal blocks
-    (:attr:`~saddlepath._engine.rollout.EngineOptions.grouped`) runs a call with fewer than half of its
+    (:attr:`~saddlepath._engine.paths.EngineOptions.grouped`) runs a call with fewer than half of its
     runs active in the flat layout (compiled when first needed): the numbers are the same."""
 
     def __init__(self, structure: GameStructure, runs: int, samples: int, opts: EngineOptions,
@@ -232,7 +232,7 @@ class Estimator:
         self._np_dtype = np.dtype(dtype)
 
         def compiled(block):
-            rollout = build_rollout(structure, self.paths, opts, proposal=self.proposal, feedback=feedback,
+            rollout = build_paths(structure, self.paths, opts, proposal=self.proposal, feedback=feedback,
                                     tracking=tracking, block=block)
             run = _estimate_fn(structure, self.runs_per_call, samples, self.paths, opts, rollout, n_plain=n_plain,
                                proposal=self.proposal, feedback=feedback, per_path=per_path, unaware=self.unaware,

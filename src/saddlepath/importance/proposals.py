@@ -18,6 +18,7 @@ The first-step term of the u*, v* estimates gains the proposal's own first-step 
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._engine.options import EngineOptions
-from .._engine.rollout import tracking_drift, tracking_width
+from .._engine.paths import tracking_drift, tracking_width
 from .._estimate.time_step import refined_rows
 from ..game import Game
 from ..weights import DEGENERATE_ESS
@@ -35,7 +36,7 @@ __all__ = ["Proposal", "OpenLoop", "FeedbackProposal", "TrackingProposal", "Refi
            "as_proposal", "check_feedback", "WarmState"]
 
 
-class Proposal:
+class Proposal(abc.ABC):
     """Base class of importance-sampling proposals (noise-channel drifts ``α``).
 
     Attributes common to all proposals:
@@ -64,9 +65,9 @@ class Proposal:
     #: the name :meth:`describe` records (default: the class name)
     record_name: ClassVar[str | None] = None
 
+    @abc.abstractmethod
     def sequence(self, game: Game, k0: int) -> np.ndarray:
         """The open-loop part as an absolute-indexed ``(N, noise_dim)`` array (rows ``< k0`` unused)."""
-        raise NotImplementedError  # pragma: no cover
 
     def describe(self) -> dict:
         """The settings, for results files (arrays and callables are named, not written)."""
@@ -179,7 +180,7 @@ class TrackingProposal(Proposal):
     builds from the minimum-action path and its LQR gains).
 
     ``alpha (N, k)``, ``gains (N, k, n)`` and ``nominal (N, n)`` are indexed by absolute step.
-    The engine evaluates the law from these tables (:func:`saddlepath._engine.rollout.tracking_drift`), so
+    The engine evaluates the law from these tables (:func:`saddlepath._engine.paths.tracking_drift`), so
     every tracking proposal of a game shares one compiled estimator, and a closed loop can give
     each run its own plan and re-plan it without compiling anything."""
 

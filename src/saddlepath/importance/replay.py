@@ -20,7 +20,7 @@ import numpy as np
 from .._cache import LRU
 from .._engine import random as sprandom
 from .._engine.options import EngineOptions, compiler_options, dtype_of, padded_paths
-from .._engine.rollout import RolloutInputs, build_rollout, first_step, step_lengths
+from .._engine.paths import PathInputs, build_paths, first_step, step_lengths
 from ..game import Game, GameStructure
 from ..weights import (
     batch_paths,
@@ -113,15 +113,15 @@ class _ReplayCompiled:
         self.tracking = bool(tracking)
         # one flat working set (no grouped blocks): a refinement often has few of its runs active,
         # and only a flat set shrinks to those
-        self._rollout = build_rollout(structure, self.padded, opts, proposal=True, feedback=feedback, tracking=tracking)
-        self._replayer = build_rollout(structure, self.padded, opts, proposal=True, feedback=feedback, accumulate=runs,
+        self._rollout = build_paths(structure, self.padded, opts, proposal=True, feedback=feedback, tracking=tracking)
+        self._replayer = build_paths(structure, self.padded, opts, proposal=True, feedback=feedback, accumulate=runs,
                                        tracking=tracking)
         co = compiler_options(opts)
         self.weights = jax.jit(self._weights, compiler_options=co)
         self.moments = jax.jit(self._moments, compiler_options=co)
 
     def _inputs(self, key, alpha, eta, sigma, tau, first):
-        return RolloutInputs(key=key, alpha=alpha.astype(self.dtype), eta=eta, sigma=sigma, tau=tau, first=first)
+        return PathInputs(key=key, alpha=alpha.astype(self.dtype), eta=eta, sigma=sigma, tau=tau, first=first)
 
     def _weights(self, x, k0, run_ids, active, key, alpha, lam, eta, sigma, tau, first):
         R, S, P, dtype = self.runs, self.samples, self.paths, self.dtype

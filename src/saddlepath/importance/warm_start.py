@@ -25,7 +25,7 @@ import numpy as np
 
 from .._engine import random as sprandom
 from .._engine.options import EngineOptions, dtype_of
-from .._engine.rollout import tracking_width
+from .._engine.paths import tracking_width
 from .._estimate.estimates import Estimates
 from .._estimate.estimator import get_estimator
 from ..game import Game

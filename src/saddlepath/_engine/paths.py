@@ -53,12 +53,12 @@ from . import random as sprandom
 from .options import EngineOptions, check_scheme, device_count, dtype_of
 from .soa import soa_vmap
 
-__all__ = ["RolloutInputs", "RolloutOutput", "build_rollout", "bridge_crossing_probability", "first_step",
+__all__ = ["PathInputs", "PathOutput", "build_paths", "bridge_crossing_probability", "first_step",
            "group_block", "step_lengths", "tracking_drift", "tracking_width"]
 
 
 @dataclass
-class RolloutOutput:
+class PathOutput:
     cost: jax.Array  # (P,) path cost S (φ + ∫V dt)
     exited: jax.Array  # (P,) bool, left the safe set before T
     log_lr: jax.Array  # (P,) log likelihood ratio of the proposal (0 without one)
@@ -69,7 +69,7 @@ class RolloutOutput:
     sums: dict | None = None
 
 
-class RolloutInputs(NamedTuple):
+class PathInputs(NamedTuple):
     """The inputs every path of a rollout shares (traced: a new value compiles nothing)."""
 
     key: jax.Array  #: uint32 noise key
@@ -254,7 +254,7 @@ class _PathKernel:
     """One compiled rollout's static parts (the game structure's functions in the engine's layout,
     the options) and the pieces of its loop, traced in this order per step.  The game's numbers
     (``η``, a constant ``Σ``) and the start's offset from the grid arrive traced
-    (:class:`RolloutInputs`)."""
+    (:class:`PathInputs`)."""
 
     def __init__(self, structure: GameStructure, opts: EngineOptions, dtype, devices: int, local_paths: int,
                  proposal: bool, feedback: Callable | None, groups: int, tracking: bool = False,
@@ -306,13 +306,13 @@ class _PathKernel:
         self.augment = (soa_vmap(structure.augment.terms, (True, False, False)) if structure.augment is not None
                         else None)
 
-    def augment_terms(self, x, t, step, inp: RolloutInputs):
+    def augment_terms(self, x, t, step, inp: PathInputs):
         """The augmentation's ``(dV (P,), df (n, P))`` at the step's states, from the step's table row."""
         row = lax.dynamic_index_in_dim(inp.augment, jnp.minimum(step, self.steps - 1), keepdims=False)
         dV, df = self.augment(x, t, row.astype(self.dtype))
         return dV.astype(self.dtype), None if df is None else df.astype(self.dtype)
 
-    def drift_at(self, x, t, step, inp: RolloutInputs, heun: bool):
+    def drift_at(self, x, t, step, inp: PathInputs, heun: bool):
         """The drift that the Heun corrector averages at ``x`` (n, P), time ``t`` and ``step``: the game's
         ``f`` plus the augmentation's with ``heun``, else the augmentation's only (None without one)."""
         extra = self.augment_terms(x, t, step, inp)[1] if self.augment is not None else None
@@ -321,7 +321,7 @@ class _PathKernel:
         f = self.drift(x, t).astype(self.dtype)
         return f if extra is None else f + extra
 
-    def heun_correction(self, x_next, start_drift, t, step, inp: RolloutInputs, h):
+    def heun_correction(self, x_next, start_drift, t, step, inp: PathInputs, h):
         """The stochastic Heun corrector: the drift's mean over the step's two ends replaces its value at
         the start, at the predictor ``x_next`` (the Euler end point, with a proposal's push: the
         Girsanov weights change the noise's law only, so they are exact for any map from noise to
@@ -344,16 +344,16 @@ class _PathKernel:
         m, grad = self._margin_and_grad(x)
         return m.astype(self.dtype), None if grad is None else grad.astype(self.dtype)
 
-    def noise_matvec(self, v, sigma_paths, inp: RolloutInputs):
+    def noise_matvec(self, v, sigma_paths, inp: PathInputs):
         """``Σ v`` for ``v`` (k, P): multiply-adds with a constant Σ, else per path."""
         return (_pattern_matvec(self.sigma_pattern, inp.sigma, v, self.dtype) if self.sigma_pattern is not None
                 else _matvec_soa(sigma_paths, v))
 
-    def step_length(self, step, k0, inp: RolloutInputs):
+    def step_length(self, step, k0, inp: PathInputs):
         """``(Δ_j, √Δ_j)`` of step ``step`` (:func:`step_lengths`)."""
         return step_lengths(step, k0, inp.tau, inp.first, self.steps, self.dt, self.sqrt_dt, self.dtype)
 
-    def euler_maruyama(self, x, t, eps, inp: RolloutInputs, h, sqrt_h, extra_drift=None):
+    def euler_maruyama(self, x, t, eps, inp: PathInputs, h, sqrt_h, extra_drift=None):
         """The plain step ``x + f Δ + Σ ε √Δ`` for normals ``eps`` (k, P) (``f`` plus ``extra_drift``,
         an augmentation's, where given); also returns the per-path Σ (n, k, P), or None where Σ is
         constant, and the drift it used."""
@@ -384,7 +384,7 @@ class _PathKernel:
             drift = [a + fb[j] for j, a in enumerate(drift)]
         return jnp.stack(drift)
 
-    def girsanov(self, x_next, state: PathState, eps, live, sigma_paths, inp: RolloutInputs, h, sqrt_h):
+    def girsanov(self, x_next, state: PathState, eps, live, sigma_paths, inp: PathInputs, h, sqrt_h):
         """The proposal's drift (the carried ``state.drift``) added to the plain step and the Girsanov
         increment of the log likelihood ratio, ``log dP/dQ_α = −αᵀε√Δ − (c − ½)‖α‖²Δ``, for the
         running paths."""
@@ -413,7 +413,7 @@ class _PathKernel:
                                              state.group[0], G, axis=0).astype(self.dtype))  # (G, width)
         return [jnp.broadcast_to(rows[:, j, None], (G, paths // G)).reshape(paths) for j in range(rows.shape[1])]
 
-    def exit_test(self, state: PathState, x_next, sigma_paths, step, inp: RolloutInputs, h):
+    def exit_test(self, state: PathState, x_next, sigma_paths, step, inp: PathInputs, h):
         """Which paths exit in this step (outside at ``x_next``, or, with the bridge, crossing
         between the grid points), and the margin and its gradient at ``x_next``."""
         margin, margin_grad = self.margin(x_next)
@@ -425,14 +425,14 @@ class _PathKernel:
             exits = exits | (u < crossing)
         return exits, margin, margin_grad
 
-    def time(self, step, k0, inp: RolloutInputs):
+    def time(self, step, k0, inp: PathInputs):
         """The start time of step ``step``: ``t0 + k0 Δ + τ`` for the first, ``t0 + step Δ + τ + h₀ − Δ``
         after it (``h₀`` the first step's length) in the engine's dtype."""
         dtype = self.dtype
         grid = jnp.asarray(self.t0, dtype) + step.astype(dtype) * jnp.asarray(self.dt, dtype)
         return grid + jnp.where(step == k0, inp.tau, _offset(inp, self.dt, dtype))
 
-    def step(self, step, state: PathState, k0, inp: RolloutInputs):
+    def step(self, step, state: PathState, k0, inp: PathInputs):
         """Step ``step`` of every path still running; the new state, the step's normals (k, P)
         and which paths ran it (alive and before T)."""
         t = self.time(step, k0, inp)
@@ -488,7 +488,7 @@ class _PathKernel:
                     den=_add_at_step(sums["den"], group_sum(weight), (zero, row)),
                     dc=_add_at_step(sums["dc"], group_sum(weight * state.coef), (zero, row)))
 
-    def step_block(self, carry, k0, inp: RolloutInputs):
+    def step_block(self, carry, k0, inp: PathInputs):
         """``unroll`` steps (masked past T), with their per-group sums."""
         step, state, sums = carry
         for offset in range(self.unroll):
@@ -497,14 +497,14 @@ class _PathKernel:
                 sums = self.add_group_sums(sums, step + offset, state, eps, live)
         return step + self.unroll, state, sums
 
-    def loop_body(self, carry, k0, inp: RolloutInputs):
+    def loop_body(self, carry, k0, inp: PathInputs):
         # the exit test counts the alive paths (a pass over the batch, in scalar code on the
         # CPU): between two tests the loop runs a block of steps, masked past T
         if self.count_every == 1:
             return self.step_block(carry, k0, inp)
         return lax.fori_loop(0, self.count_every, lambda _, block: self.step_block(block, k0, inp), carry)
 
-    def initial_state(self, x, alive, ids, group, coef, weight, start_step, inp: RolloutInputs) -> PathState:
+    def initial_state(self, x, alive, ids, group, coef, weight, start_step, inp: PathInputs) -> PathState:
         """The working set at the start: the start states (P, n) laid out (n, P); a path
         starting outside the safe set counts as exited."""
         dtype = self.dtype
@@ -527,7 +527,7 @@ class _PathKernel:
             state = state._replace(drift=self.proposal_drift(x, self.time(step, step, inp), step, state, inp.alpha))
         return state
 
-    def compacting_loop(self, state: PathState, start_step, inp: RolloutInputs):
+    def compacting_loop(self, state: PathState, start_step, inp: PathInputs):
         """Run the steps from ``start_step`` until every path has exited or reached T, over
         working sets of shrinking ``widths``: a level ends when at most the next width is still
         alive, and its alive paths move, in order, into the next level's working set (in blocks: when
@@ -560,7 +560,7 @@ class _PathKernel:
                 state = _take(state, _alive_first(state.alive, next_width, blocks))
         return result, sums
 
-    def run(self, x, alive, ids, start_step, group, coef, weight, inp: RolloutInputs):
+    def run(self, x, alive, ids, start_step, group, coef, weight, inp: PathInputs):
         """The rollout of one device's paths: ``(cost, exited, log_lr, finite, sums)``."""
         state = self.initial_state(x, alive, ids, group, coef, weight, start_step, inp)
         result, sums = self.compacting_loop(state, start_step, inp)
@@ -619,7 +619,7 @@ def _affine_drift_rows(row, x, k: int, n: int) -> list:
     return out
 
 
-def _offset(inp: RolloutInputs, dt: float, dtype):
+def _offset(inp: PathInputs, dt: float, dtype):
     """Where the steps after the first lie against the grid: ``τ + h₀ − Δ`` (0 for a start on the grid with
     a whole first step)."""
     return inp.tau + inp.first - jnp.asarray(dt, dtype)
@@ -647,14 +647,14 @@ def step_lengths(step, k0, tau, first, steps: int, dt: float, sqrt_dt: float, dt
     return h, jnp.where(whole, sqrt_c, jnp.sqrt(jnp.maximum(h, 0.0)))
 
 
-def build_rollout(structure: GameStructure, paths: int, opts: EngineOptions, proposal: bool = False,
+def build_paths(structure: GameStructure, paths: int, opts: EngineOptions, proposal: bool = False,
                   feedback: Callable | None = None, accumulate: int = 0, tracking: bool = False,
                   block: int | None = None) -> Callable:
     """Compile-ready rollout over ``paths`` paths (a multiple of the device count) for games of this
     :class:`~saddlepath.game.GameStructure`.
 
     Returns ``fn(x_start (P, n), alive0 (P,), ids (P,) uint32, k0, inputs, group (P,), coef (P,), weight (P,))
-    -> RolloutOutput``, ``k0`` the start step and ``inputs`` the shared :class:`RolloutInputs` (the noise
+    -> PathOutput``, ``k0`` the start step and ``inputs`` the shared :class:`PathInputs` (the noise
     key, the proposal tables ``alpha``, the game's ``η`` and constant ``Σ``, the start's offset ``τ``
     from the grid point ``t0 + k0 Δ``).  With ``proposal=True`` path ``i`` is sampled from
     ``dx = f dt + Σ(c_i α dt + dw)`` with the open-loop ``alpha[group, step]`` (shape
@@ -673,7 +673,7 @@ def build_rollout(structure: GameStructure, paths: int, opts: EngineOptions, pro
     table rows, not a new function to compile.
 
     ``accumulate=G`` (with ``proposal=True``) adds a per-path ``weight`` input and
-    returns in ``RolloutOutput.sums`` the per-step sums, for each group ``g < G``,
+    returns in ``PathOutput.sums`` the per-step sums, for each group ``g < G``,
     over the paths of the group still running at that step, of ``weight·ε``,
     ``weight`` and ``weight·c`` (what a cross-entropy update of an open-loop
     proposal needs; paths with ``alive0`` False cost nothing after compaction, in the flat layout).
@@ -698,7 +698,7 @@ def build_rollout(structure: GameStructure, paths: int, opts: EngineOptions, pro
                          None if block is None else int(block))
     fn = _sharded(kernel.run, devices)
 
-    def rollout(x_start, alive0, ids, k0, inputs: RolloutInputs, group=None, coef=None, weight=None):
+    def rollout(x_start, alive0, ids, k0, inputs: PathInputs, group=None, coef=None, weight=None):
         if group is None:
             group = jnp.zeros(x_start.shape[0], jnp.int32)
         if coef is None:
@@ -706,6 +706,6 @@ def build_rollout(structure: GameStructure, paths: int, opts: EngineOptions, pro
         if weight is None:
             weight = jnp.zeros(x_start.shape[0], dtype)
         cost, exited, log_lr, finite, sums = fn(x_start, alive0, ids, k0, group, coef, weight, inputs)
-        return RolloutOutput(cost=cost, exited=exited, log_lr=log_lr, finite=finite, sums=sums if groups else None)
+        return PathOutput(cost=cost, exited=exited, log_lr=log_lr, finite=finite, sums=sums if groups else None)
 
     return rollout
