@@ -46,6 +46,7 @@ nav:
   - Risk and η: risk.md
   - Time step: time-step.md
   - PDE references: pde.md
+  - Many dimensions: high-dimensions.md
   - Beyond Assumption 1: iterative.md
   - Engine design: engine.md
   - Results: results.md

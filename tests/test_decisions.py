@@ -137,6 +137,9 @@ def test_the_controller_decides_as_simulate_does(game):
     np.testing.assert_allclose(u, res.u[0], rtol=1e-6)
     np.testing.assert_allclose(ctrl.last.v, res.v[0], rtol=1e-6)
     assert ctrl.last.hold == pytest.approx(pe.dt) and ctrl.last.ess == pytest.approx(float(res.ess[0]))
+    assert 0.0 <= ctrl.last.hold_exit_probability < 1.0
+    with pytest.warns(DeprecationWarning, match="hold_exit_probability"):
+        assert ctrl.last.risk == ctrl.last.hold_exit_probability  # the old name
     np.testing.assert_array_equal(ctrl([0.31, 0.3], 0.5 * pe.dt), u)  # held: no new decision yet
     with pytest.raises(RuntimeError, match="reset"):
         sp.Controller(pe, samples=300)([0.3, 0.3], 0.0)

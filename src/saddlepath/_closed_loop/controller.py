@@ -17,6 +17,7 @@ together); :class:`Controller` is one run's, for a simulator or a machine of you
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import jax
@@ -103,10 +104,17 @@ class Decision:
     v_stderr: np.ndarray | None
     ess: float
     hold: float  #: how long the decision is held (time)
-    risk: float  #: predicted exit probability while it is held
+    hold_exit_probability: float  #: predicted probability of exiting while the decision is held
     seconds: float
     estimates: Estimates | None = None
     record: dict = field(default_factory=dict)
+
+    @property
+    def risk(self) -> float:
+        """Deprecated name of :attr:`hold_exit_probability` ("risk" is η calibration, :mod:`saddlepath.risk`)."""
+        warnings.warn("Decision.risk is deprecated: use Decision.hold_exit_probability; the old name goes at the "
+                      "next minor version", DeprecationWarning, stacklevel=2)
+        return self.hold_exit_probability
 
 
 class BatchController:
@@ -312,5 +320,5 @@ class Controller:
         ess = float("nan") if res is None else float(np.asarray(res.agent_ess(batch.unaware))[0])
         return Decision(t=game.t0 + tick * game.dt / TICKS, u=batch.u[0].copy(), v=batch.v[0].copy(), u_stderr=pick(se),
                         v_stderr=None if res is None else pick(res.v_se), ess=ess,
-                        hold=float(batch.next_tick[0] - tick) * game.dt / TICKS, risk=float(batch.risk[0]),
+                        hold=float(batch.next_tick[0] - tick) * game.dt / TICKS, hold_exit_probability=float(batch.risk[0]),
                         seconds=seconds, estimates=res, record=record)

@@ -53,6 +53,9 @@ from .estimates import Estimates
 __all__ = ["AGREEMENT_Z", "SPREAD_ESS_FRACTION", "SPREAD_MIN_ESS", "Batch", "Verdict", "host_pareto_k", "judge",
            "outcomes_check", "pool", "spread", "tail_check"]
 
+#: the smallest difference the agreement check resolves, relative to the numbers' scale (at least 1): float32's
+#: resolution, below which a difference is rounding, not disagreement
+RESOLUTION = float(np.finfo(np.float32).eps)
 #: two estimates agree where they differ by at most this many combined standard errors (with the
 #: 3 + u-components quantities compared, about 1 % false alarms for Gaussian errors)
 AGREEMENT_Z = 3.0
@@ -218,8 +221,10 @@ def _compare(est: Batch, check: Batch, z_max: float) -> dict:
     z = {}
     for name, (a, sa) in mine.items():
         b, sb = theirs[name]
-        s = float(np.hypot(sa, sb))
-        z[name] = float((b - a) / s) if s > 0 else (0.0 if a == b else float(np.copysign(np.inf, b - a)))
+        # at least float32's resolution of the numbers: a probability of 1e-18 (an exit that costs e^-40) has a
+        # standard error that underflows to 0, and two such batches differ by nothing that matters
+        s = max(float(np.hypot(sa, sb)), RESOLUTION * max(1.0, abs(a), abs(b)))
+        z[name] = float((b - a) / s)
     tail = tail_check(check)
     usable = tail["ok"]
     if z["log_xi"] > z_max:
