@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
+from .. import pde
 from ..game import Game
 from ..sets import Box
 
@@ -110,8 +111,6 @@ class ProductReference:
 def product_reference(game: Game, x, parts: list[Subsystem] | None = None, nodes: int = 801) -> ProductReference:
     """The product reference of a :func:`decoupled` game at ``x`` (time ``game.t0``), from 1-D grid solves
     at ``nodes`` and ``2 nodes − 1`` points (each distinct subsystem solved once)."""
-    from .. import pde
-
     p = game.params
     n, lam = int(p["n"]), float(p["lam"])
     parts = subsystems(n) if parts is None else list(parts)
