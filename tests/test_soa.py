@@ -102,3 +102,30 @@ def test_the_librarys_own_functions_are_evaluated_row_by_row():
     for fn, args in cases:
         assert soa.fallback_reason(fn, (True,) + (False,) * (len(args) - 1), *args) is None, fn
     assert "sort" in soa.fallback_reason(lambda x: jnp.sort(x), (True,), x2)
+
+
+def test_a_gradient_under_shard_map_is_evaluated_row_by_row():
+    """The engine runs its loop under ``shard_map``, where a set's gradient carries placement operations
+    (``reshard``); they once sent the bridge's gradient to jax.vmap, a (P, n) layout transposed every step
+    (2-5x slower at 8 to 32 coordinates)."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    from saddlepath.sets import Box
+
+    if len(jax.devices()) < 2:
+        pytest.skip("needs two host devices")
+    mesh = Mesh(np.asarray(jax.devices()[:2]), ("paths",))
+    fn = jax.value_and_grad(Box([-1.0] * 3, [1.0] * 3).signed_distance)
+    reasons = []
+
+    def local(x):
+        reasons.append(soa.fallback_reason(fn, (True,), jnp.zeros(3)))
+        d, g = soa_vmap(fn, (True,))(x)
+        return jnp.concatenate([d[None], g])
+
+    x = jnp.asarray(np.random.default_rng(0).uniform(-0.9, 0.9, (3, 8)), jnp.float32)
+    out = jax.shard_map(local, mesh=mesh, in_specs=PartitionSpec(None, "paths"),
+                        out_specs=PartitionSpec(None, "paths"))(x)
+    d, g = jax.vmap(fn, in_axes=1, out_axes=-1)(x)
+    assert reasons == [None], reasons
+    np.testing.assert_allclose(np.asarray(out), np.concatenate([np.asarray(d)[None], np.asarray(g)]), rtol=1e-6)

@@ -96,7 +96,9 @@ class PathState(NamedTuple):
     #: (k, P) the proposal drift ``α`` at the path's state and step (with a proposal)
     drift: jax.Array | None
     eps: jax.Array | None  #: (k, P) the step's normals (with a proposal)
-    margin_grad: jax.Array | None  #: (n, P) gradient of the signed distance at ``x`` (with the bridge)
+    #: (P,) the signed distance's noise ``σ_d² = ‖Σᵀ∇d‖²`` at ``x`` (with the bridge): carried as one number per
+    #: path, not the gradient (n, P), whose rows XLA:CPU would recompute in each consumer (O(n²) per step)
+    margin_noise: jax.Array | None
     group: jax.Array | None  #: (P,) int32 proposal group: the row of ``alpha`` (with a proposal)
     ids: jax.Array  #: (P,) uint32 path ids, which pick the noise
     log_lr: jax.Array  #: (P,) Girsanov log likelihood ratio so far
@@ -167,14 +169,18 @@ def _matvec_soa(sigma, v):
     return sum((sigma[:, j] * v[j][None] for j in range(1, sigma.shape[1])), sigma[:, 0] * v[0][None])
 
 
-def _bridge_soa(d0, d1, g0, pattern, sigma, sigma_paths, dt, dtype):
-    """:func:`bridge_crossing_probability` in the engine's layout (gradients ``g0`` (n, P)),
-    without a matrix product: ``Σᵀ∇d`` by multiply-adds (constant ``Σ`` of zero ``pattern``) or per path."""
+def _boundary_noise(g, pattern, sigma, sigma_paths, dtype):
+    """``σ_d² = ‖Σᵀ∇d‖²`` (P,) in the engine's layout (gradients ``g`` (n, P)), without a matrix product:
+    ``Σᵀ∇d`` by multiply-adds (constant ``Σ`` of zero ``pattern``) or per path (``sigma_paths`` (n, k, P))."""
     if pattern is not None:
-        proj = _pattern_matvec(_transposed(pattern), sigma.T, g0, dtype)  # (k, P)
+        # row by row, never stacked: a stacked (k, P) is one fusion per row, each recomputing what the
+        # rows share (a box's nearest face: O(n) per row, O(n²) per step)
+        proj = [r for r in _pattern_matvec_rows(_transposed(pattern), sigma.T, g) if r is not None]
     else:
-        proj = _rowsum(sigma_paths * g0[:, None, :])  # (k, P)
-    return _crossing(d0, d1, _rowsum(proj * proj), dt)
+        proj = list(_rowsum(sigma_paths * g[:, None, :]))  # (k, P)
+    if not proj:
+        return jnp.zeros(g.shape[1:], dtype)
+    return sum((r * r for r in proj[1:]), proj[0] * proj[0])
 
 
 def _widths(P: int, opts: EngineOptions) -> list[int]:
@@ -338,11 +344,15 @@ class _PathKernel:
         grid of twice the step (``EngineOptions.refined``) for paths that start at step ``k0``."""
         return sprandom.step_normal_rows(key, ids, step, k0, self.noise_dim, self.dtype, self.refined)
 
-    def margin(self, x):
-        """Margin (and gradient with the bridge) in the engine's dtype: JAX's x64 mode would
-        otherwise promote a float32 state against a set's float constants."""
+    def margin(self, x, t, inp: PathInputs):
+        """Margin (and, with the bridge, the boundary's noise ``σ_d²`` at ``(x, t)``) in the engine's dtype:
+        JAX's x64 mode would otherwise promote a float32 state against a set's float constants."""
         m, grad = self._margin_and_grad(x)
-        return m.astype(self.dtype), None if grad is None else grad.astype(self.dtype)
+        if grad is None:
+            return m.astype(self.dtype), None
+        sigma_paths = None if self.sigma is None else self.sigma(x, t).astype(self.dtype)
+        return m.astype(self.dtype), _boundary_noise(grad.astype(self.dtype), self.sigma_pattern, inp.sigma,
+                                                     sigma_paths, self.dtype)
 
     def noise_matvec(self, v, sigma_paths, inp: PathInputs):
         """``Σ v`` for ``v`` (k, P): multiply-adds with a constant Σ, else per path."""
@@ -413,17 +423,17 @@ class _PathKernel:
                                              state.group[0], G, axis=0).astype(self.dtype))  # (G, width)
         return [jnp.broadcast_to(rows[:, j, None], (G, paths // G)).reshape(paths) for j in range(rows.shape[1])]
 
-    def exit_test(self, state: PathState, x_next, sigma_paths, step, inp: PathInputs, h):
+    def exit_test(self, state: PathState, x_next, t_next, step, inp: PathInputs, h):
         """Which paths exit in this step (outside at ``x_next``, or, with the bridge, crossing
-        between the grid points), and the margin and its gradient at ``x_next``."""
-        margin, margin_grad = self.margin(x_next)
+        between the grid points, with the noise ``σ_d²`` of the step's start), and the margin and
+        boundary noise at ``(x_next, t_next)``."""
+        margin, noise = self.margin(x_next, t_next, inp)
         exits = ~(margin > 0)
         if self.bridge:
-            crossing = _bridge_soa(state.margin, margin, state.margin_grad, self.sigma_pattern, inp.sigma, sigma_paths,
-                                   h, self.dtype)
+            crossing = _crossing(state.margin, margin, state.margin_noise, h)
             u = sprandom.uniforms(inp.key, state.ids, step, sprandom.UniformStream.BRIDGE_EXIT, self.dtype)
             exits = exits | (u < crossing)
-        return exits, margin, margin_grad
+        return exits, margin, noise
 
     def time(self, step, k0, inp: PathInputs):
         """The start time of step ``step``: ``t0 + k0 Δ + τ`` for the first, ``t0 + step Δ + τ + h₀ − Δ``
@@ -464,17 +474,18 @@ class _PathKernel:
         state_cost = self.state_cost(x, t) if extra_cost is None else self.state_cost(x, t) + extra_cost
         running_cost = state.running_cost + jnp.where(live, state_cost * h, 0.0)
         x_next = lax.optimization_barrier(x_next)
-        exits, margin, margin_grad = self.exit_test(state, x_next, sigma_paths, step, inp, h)
+        t_next = self.time(step + 1, k0, inp)
+        exits, margin, margin_noise = self.exit_test(state, x_next, t_next, step, inp, h)
         new = state._replace(x=jnp.where(live[None], x_next, x), alive=state.alive & ~(live & exits),
                              running_cost=running_cost, log_lr=log_lr)
         if self.carry_noise:  # the next step's normals (and a proposal's drift)
             new = new._replace(eps=jnp.stack(self.normal_rows(inp.key, state.ids, step + 1, k0)))
         if self.proposal:
-            new = new._replace(drift=self.proposal_drift(new.x, self.time(step + 1, k0, inp), step + 1, new,
+            new = new._replace(drift=self.proposal_drift(new.x, t_next, step + 1, new,
                                                          inp.alpha))
         if self.bridge:
             new = new._replace(margin=jnp.where(live, margin, state.margin),
-                               margin_grad=jnp.where(live[None], margin_grad, state.margin_grad))
+                               margin_noise=jnp.where(live, margin_noise, state.margin_noise))
         return new, eps, live
 
     def add_group_sums(self, sums: dict, step, state: PathState, eps, live) -> dict:
@@ -509,18 +520,18 @@ class _PathKernel:
         starting outside the safe set counts as exited."""
         dtype = self.dtype
         x = x.astype(dtype).T  # (n, P)
-        margin, margin_grad = self.margin(x)
+        step = jnp.asarray(start_step, jnp.int32)
+        margin, margin_noise = self.margin(x, self.time(step, step, inp), inp)
         alive = alive & (margin > 0)
         P = x.shape[1]
         running_cost, log_lr = jnp.zeros(P, dtype), jnp.zeros(P, dtype)
         slot = jnp.arange(P, dtype=jnp.int32)
         if not self.bridge:
-            margin = margin_grad = None
+            margin = margin_noise = None
         group, coef = (group, coef.astype(dtype)) if self.proposal else (None, None)
         weight = weight.astype(dtype) if self.groups else None
-        state = PathState(alive=alive, coef=coef, drift=None, eps=None, margin_grad=margin_grad, group=group, ids=ids,
+        state = PathState(alive=alive, coef=coef, drift=None, eps=None, margin_noise=margin_noise, group=group, ids=ids,
                           log_lr=log_lr, margin=margin, slot=slot, running_cost=running_cost, weight=weight, x=x)
-        step = jnp.asarray(start_step, jnp.int32)
         if self.carry_noise:  # the first step's normals (and a proposal's drift), then carried (see step)
             state = state._replace(eps=jnp.stack(self.normal_rows(inp.key, ids, step, step)))
         if self.proposal:

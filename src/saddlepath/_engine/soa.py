@@ -50,6 +50,8 @@ _ELEMENTWISE = {
 }
 _REDUCERS = {"reduce_sum": lax.add, "reduce_max": lax.max, "reduce_min": lax.min, "reduce_prod": lax.mul,
              "reduce_and": lax.bitwise_and, "reduce_or": lax.bitwise_or}
+#: operations that only say where a value lies on the devices: identities on one device's rows
+_PLACEMENT = {"reshard", "mesh_cast", "pvary", "sharding_constraint"}
 _CALLS = {"pjit": "jaxpr", "jit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
           "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "custom_vjp_call_jaxpr": "fun_jaxpr",
           "remat": "jaxpr", "remat2": "jaxpr", "checkpoint": "jaxpr"}
@@ -111,7 +113,8 @@ def fallback_reason(fn: Callable, batched: tuple[bool, ...], *args) -> str | Non
     P = 2
     batched_args = [jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + (P,)) if b else jnp.asarray(a)
                     for a, b in zip(args, batched)]
-    closed = jax.make_jaxpr(fn)(*args)
+    one = [jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a)) for a in args]  # traced as soa_vmap traces it
+    closed = jax.make_jaxpr(fn)(*one)
     try:
         jax.make_jaxpr(lambda *a: _by_rows(closed, batched, a, P))(*batched_args)
     except _Unsupported as e:
@@ -222,6 +225,8 @@ def _rule(eqn, ins, P: int):
             out[idx] = eqn.primitive.bind(*[_row(a[idx], P, d) for a, d in zip(arrs, dtypes)], **p)
         return _Rows(out)
     a = _as_object(ins[0])
+    if name in _PLACEMENT:  # where a value lies (a gradient under shard_map has these): rows stay as they are
+        return _Rows(a)
     if name == "slice":
         st = p["strides"] or (1,) * a.ndim
         return _Rows(a[tuple(slice(s, e, k) for s, e, k in zip(p["start_indices"], p["limit_indices"], st))].copy())
