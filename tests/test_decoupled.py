@@ -50,7 +50,9 @@ def test_plain_estimate_in_many_dimensions(n, samples, reliable):
     sol = sp.solve(game, x, samples=samples, seed=0, proposal=None, time_step=False)
     assert sol.ess > 0.05 * samples
     # P*_fail ≈ e^-40 here: its standard error underflows, and the verdict must not read that as disagreement
-    if reliable is not None:  # at 32 coordinates the verdict flags seeds 0 and 1 (not yet understood: issue 37)
+    # at 32 coordinates plain weights keep a third of the paths (ESS share < SPREAD_ESS_FRACTION): a replicate of
+    # them is no cross-check, so the verdict rightly asks for a differently placed sampler (docs: Many dimensions)
+    if reliable is not None:
         assert sol.reliable is reliable, sol.warnings
     assert abs(sol.value - ref.J) < Z * sol.value_stderr + ref.grid_error, (sol.value, ref.J, sol.value_stderr)
     z_u = (sol.u - ref.u) / sol.u_stderr

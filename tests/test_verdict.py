@@ -24,7 +24,7 @@ from conftest import PURSUIT_X0
 from saddlepath._engine.options import EngineOptions
 from saddlepath._estimate.estimates import Estimates
 from saddlepath._estimate.estimator import get_estimator
-from saddlepath._estimate.verdict import Batch, judge, pool
+from saddlepath._estimate.verdict import AGREEMENT_FAMILY, AGREEMENT_Z, Batch, family_z, judge, pool
 from saddlepath.cli import main
 from saddlepath.experiments.pde_validation import saddle_failure_pair
 from saddlepath.risk import EtaCurve, check_root
@@ -85,6 +85,30 @@ def test_judge_sees_weight_a_batch_missed():
     other = _batch("plan 2", -44.32, 0.012, (0.70, 0.01), (0.03, 0.03), 0.87, 0.012, k=0.4)
     ok = judge(plan, [plain, other])
     assert ok.reliable and ok.stderr["p_fail_se"] == 0.01
+
+
+def test_agreement_limit_keeps_its_false_alarm_rate_in_many_dimensions():
+    """Independent Gaussian z-scores, 20 000 families of m (a check of the limit itself, by simulation): the
+    chance that any exceeds :func:`family_z` stays at most the Bonferroni bound it is built on, 2 F Φ(−3), for
+    any m; up to F quantities the limit is 3 exactly (the paper's games, unchanged), and with 66 (a
+    32-coordinate game) the plain limit of 3 would raise a false alarm about one check in six."""
+    bound = 2 * AGREEMENT_FAMILY * norm.sf(AGREEMENT_Z)
+    rng = np.random.default_rng(0)
+    families = 20_000
+    for m in (2, AGREEMENT_FAMILY, 66, 130):
+        z = np.abs(rng.standard_normal((families, m))).max(axis=1)
+        rate = float(np.mean(z > family_z(AGREEMENT_Z, m)))
+        assert rate <= bound + 3 * np.sqrt(bound * (1 - bound) / families), (m, rate, bound)
+        if m <= AGREEMENT_FAMILY:
+            assert family_z(AGREEMENT_Z, m) == AGREEMENT_Z
+    assert float(np.mean(np.abs(rng.standard_normal((families, 66))).max(axis=1) > AGREEMENT_Z)) > 0.1
+    # the judge uses it: 33 components of u (and of v), one of them 3.3 standard errors off, agree
+    n = 33
+    est = _batch("plain", -1.0, 0.01, [0.0] * n, [0.1] * n, 0.1, 0.01)
+    off = [0.0] * n
+    off[4] = 0.33 * np.sqrt(2)  # 3.3 combined standard errors
+    row = judge(est, [_batch("plain", -1.0, 0.01, off, [0.1] * n, 0.1, 0.01)]).diagnostics["agreement"]["checks"][0]
+    assert row["outcome"].startswith("agrees") and 3.2 < row["max_abs_z"] < row["z_limit"], row
 
 
 def test_judge_tail_and_outcomes():

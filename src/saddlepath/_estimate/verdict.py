@@ -45,12 +45,14 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 from scipy.special import logsumexp
+from scipy.stats import norm
 
 from .._cache import jitted
 from ..weights import DEGENERATE_ESS, pareto_k, pareto_k_samples_needed, pareto_k_threshold
 from .estimates import Estimates
 
-__all__ = ["AGREEMENT_Z", "SPREAD_ESS_FRACTION", "SPREAD_MIN_ESS", "Batch", "Verdict", "host_pareto_k", "judge",
+__all__ = ["AGREEMENT_FAMILY", "AGREEMENT_Z", "family_z", "SPREAD_ESS_FRACTION", "SPREAD_MIN_ESS", "Batch",
+           "Verdict", "host_pareto_k", "judge",
            "outcomes_check", "pool", "spread", "tail_check"]
 
 #: the smallest difference the agreement check resolves, relative to the numbers' scale (at least 1): float32's
@@ -59,6 +61,9 @@ RESOLUTION = float(np.finfo(np.float32).eps)
 #: two estimates agree where they differ by at most this many combined standard errors (with the
 #: 3 + u-components quantities compared, about 1 % false alarms for Gaussian errors)
 AGREEMENT_Z = 3.0
+#: up to this many quantities compared the agreement limit is ``z_max`` itself; a game with more (u* and v* of
+#: many coordinates) gets the Bonferroni limit of the same family-wise false-alarm rate (:func:`family_z`)
+AGREEMENT_FAMILY = 6
 #: a replicate of the same sampler cross-checks an estimate only where that sampler's ESS is at
 #: least this share of its paths (:attr:`saddlepath.AutoImportance.plain_ess_fraction`'s default)
 SPREAD_ESS_FRACTION = 0.5
@@ -215,6 +220,17 @@ def spread(batch: Batch, fraction: float = SPREAD_ESS_FRACTION) -> bool:
     return bool(batch.ess >= fraction * batch.samples or (batch.pareto_k == -np.inf and batch.ess >= SPREAD_MIN_ESS))
 
 
+def family_z(z_max: float, quantities: int) -> float:
+    """The agreement limit for ``quantities`` compared at once: ``z_max`` for up to :data:`AGREEMENT_FAMILY`, and
+    beyond, the limit at which the chance that any of them exceeds it by chance stays at most what it is for
+    :data:`AGREEMENT_FAMILY` at ``z_max`` (Bonferroni: ``2 F Φ(−z_max) / (2 m)`` per quantity).  Without it a
+    64-coordinate game compares 130 quantities at 3 standard errors and one check in three fails by chance."""
+    if quantities <= AGREEMENT_FAMILY:
+        return float(z_max)
+    alpha = 2.0 * AGREEMENT_FAMILY * float(norm.sf(z_max))
+    return max(float(z_max), float(norm.isf(alpha / (2.0 * quantities))))
+
+
 def _compare(est: Batch, check: Batch, z_max: float) -> dict:
     """One check batch against the estimate: z-scores of every quantity, and what they show."""
     mine, theirs = est.quantities(), check.quantities()
@@ -235,9 +251,10 @@ def _compare(est: Batch, check: Batch, z_max: float) -> dict:
         outcome = "not usable (heavy tail)"
     else:
         worst = max(z, key=lambda n: abs(z[n]))
-        outcome = "agrees" if abs(z[worst]) <= z_max else f"disagrees on {worst}"
+        outcome = "agrees" if abs(z[worst]) <= family_z(z_max, len(z)) else f"disagrees on {worst}"
     return dict(sampler=check.sampler, samples=check.samples, batches=check.batches, pareto_k=tail["pareto_k"],
                 tail_ok=tail["ok"], ess=_num(check.ess), z=z, max_abs_z=float(max(abs(v) for v in z.values())),
+                z_limit=family_z(z_max, len(z)),
                 outcome=outcome, counts=bool(usable or outcome == "estimate missed weight"),
                 estimates={name: v[0] for name, v in theirs.items()})
 
