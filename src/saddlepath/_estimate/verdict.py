@@ -243,6 +243,7 @@ def _compare(est: Batch, check: Batch, z_max: float) -> dict:
         z[name] = float((b - a) / s)
     tail = tail_check(check)
     usable = tail["ok"]
+    limit = family_z(z_max, len(z))
     if z["log_xi"] > z_max:
         outcome = "estimate missed weight"  # the check found weight the estimate's paths did not
     elif usable and z["log_xi"] < -z_max:
@@ -251,10 +252,10 @@ def _compare(est: Batch, check: Batch, z_max: float) -> dict:
         outcome = "not usable (heavy tail)"
     else:
         worst = max(z, key=lambda n: abs(z[n]))
-        outcome = "agrees" if abs(z[worst]) <= family_z(z_max, len(z)) else f"disagrees on {worst}"
+        outcome = "agrees" if abs(z[worst]) <= limit else f"disagrees on {worst}"
     return dict(sampler=check.sampler, samples=check.samples, batches=check.batches, pareto_k=tail["pareto_k"],
                 tail_ok=tail["ok"], ess=_num(check.ess), z=z, max_abs_z=float(max(abs(v) for v in z.values())),
-                z_limit=family_z(z_max, len(z)),
+                z_limit=limit,
                 outcome=outcome, counts=bool(usable or outcome == "estimate missed weight"),
                 estimates={name: v[0] for name, v in theirs.items()})
 
