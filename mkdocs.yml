@@ -47,6 +47,7 @@ nav:
   - Time step: time-step.md
   - PDE references: pde.md
   - Many dimensions: high-dimensions.md
+  - Robots in an arena (12-D): arena.md
   - Beyond Assumption 1: iterative.md
   - Engine design: engine.md
   - Results: results.md

@@ -12,6 +12,12 @@ reference in the estimate's own standard errors; the process's resident memory a
 defaults are timed up to ``--default-max-dim``: above about 20 coordinates plain weights fall below half
 an ESS share and the defaults plan a proposal, whose compilation in many dimensions is not yet cut (issue 37).
 The JSON is written after every ``N``.
+
+``--auto-tolerance TOL`` adds a column: ``solve(..., samples="auto", tolerance=TOL)`` with the defaults
+(up to ``--default-max-dim``) and with ``proposal=None`` (every ``N``, at most ``--auto-max-samples``
+paths): the estimate's paths, all paths of the estimate and its checks (``auto_paths``), the verdict,
+why it stopped, and the errors against the reference.  ``--no-fixed`` skips the fixed-sample columns
+(to add the auto column on its own).
 """
 
 from __future__ import annotations
@@ -51,7 +57,9 @@ def one(game, x, ref, samples: int, seed: int, kwargs: dict) -> dict:
                 J=float(sol.value), J_stderr=float(sol.value_stderr), z_J=round(float((sol.value - ref.J) / sol.value_stderr), 2),
                 max_abs_z_u=round(float(np.max(np.abs(z_u))), 2), ess=round(float(sol.ess)),
                 pareto_k=round(float(sol.diagnostics.get("tail", {}).get("pareto_k", np.nan)), 3),
-                paths_drawn=paths_drawn(sol), steps=int(game.steps))
+                paths_drawn=paths_drawn(sol), steps=int(game.steps), samples=int(sol.samples),
+                stop=sol.diagnostics.get("samples_auto", {}).get("stopped"),
+                auto_paths=sol.diagnostics.get("samples_auto", {}).get("paths"))
 
 
 def sampler_row(game, x, ref, samples: int, seeds: list[int], kwargs: dict) -> dict:
@@ -65,7 +73,22 @@ def sampler_row(game, x, ref, samples: int, seeds: list[int], kwargs: dict) -> d
                 within_4se=sum(abs(r["z_J"]) < 4 and r["max_abs_z_u"] < 4 for r in runs))
 
 
-def compute(dims: list[int], samples: int, seeds: list[int], default_max_dim: int, out_path: Path | None) -> dict:
+def auto_row(game, x, ref, tolerance: float, max_samples: int, seeds: list[int], kwargs: dict) -> dict:
+    """``samples="auto"`` per seed: the estimate's paths, all paths drawn, the verdict and the stop."""
+    runs = []
+    for s in seeds:
+        r = one(game, x, ref, "auto", s, dict(tolerance=tolerance, max_samples=max_samples, **kwargs))
+        runs.append(r)
+    return dict(tolerance=tolerance, max_samples=max_samples, runs=runs,
+                median_samples=float(np.median([r["samples"] for r in runs])),
+                median_auto_paths=float(np.median([r["auto_paths"] for r in runs])),
+                median_seconds=float(np.median([r["seconds"] for r in runs])),
+                reliable=sum(bool(r["reliable"]) for r in runs),
+                within_4se=sum(abs(r["z_J"]) < 4 and r["max_abs_z_u"] < 4 for r in runs))
+
+
+def compute(dims: list[int], samples: int, seeds: list[int], default_max_dim: int, out_path: Path | None,
+            fixed: bool = True, auto_tolerance: float | None = None, auto_max_samples: int = 200_000) -> dict:
     out = dict(benchmark="dimension_scaling", cpu=cpu_model(), samples=samples, seeds=seeds,
                date=time.strftime("%Y-%m-%d"), rows=[])
     for n in dims:
@@ -73,14 +96,18 @@ def compute(dims: list[int], samples: int, seeds: list[int], default_max_dim: in
         x = 0.3 * np.cos(np.arange(n))
         ref = product_reference(game, x)
         row = dict(n=n, reference_J=ref.J, grid_error=ref.grid_error, exit_bound=ref.exit_bound)
-        row["plain"] = sampler_row(game, x, ref, samples, seeds, dict(proposal=None))
-        if n <= default_max_dim:
-            row["default"] = sampler_row(game, x, ref, samples, seeds, {})
+        if fixed:
+            row["plain"] = sampler_row(game, x, ref, samples, seeds, dict(proposal=None))
+            if n <= default_max_dim:
+                row["default"] = sampler_row(game, x, ref, samples, seeds, {})
+        if auto_tolerance is not None:
+            row["auto_plain"] = auto_row(game, x, ref, auto_tolerance, auto_max_samples, seeds, dict(proposal=None))
+            if n <= default_max_dim:
+                row["auto_default"] = auto_row(game, x, ref, auto_tolerance, auto_max_samples, seeds, {})
         row["rss_mb"], row["peak_rss_mb"] = (round(v) for v in rss_mb())
         out["rows"].append(row)
-        p = row["plain"]
-        print(f"N={n}: plain {p['warm_seconds']} s warm ({p['first_call_seconds']} s first), reliable "
-              f"{p['reliable']}/{len(seeds)}, within 4 SE {p['within_4se']}/{len(seeds)}", file=sys.stderr, flush=True)
+        print(f"N={n}: " + ", ".join(f"{k} reliable {v['reliable']}/{len(seeds)}" for k, v in row.items()
+                                      if isinstance(v, dict)), file=sys.stderr, flush=True)
         if out_path is not None:  # after every N: the large ones take minutes
             report(out, out_path.parent, out_path.name)
     return out
@@ -93,8 +120,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--default-max-dim", type=int, default=16, help="time the default solve up to this N")
     ap.add_argument("--out", type=Path, default=None, help="write the JSON here")
+    ap.add_argument("--auto-tolerance", type=float, default=None, help="add samples='auto' with this tolerance on u*")
+    ap.add_argument("--auto-max-samples", type=int, default=200_000, help="the auto column's budget of paths")
+    ap.add_argument("--no-fixed", action="store_true", help="skip the fixed-sample columns")
     a = ap.parse_args()
-    data = compute(a.dims, a.samples, a.seeds, a.default_max_dim, a.out)
+    data = compute(a.dims, a.samples, a.seeds, a.default_max_dim, a.out, fixed=not a.no_fixed,
+                   auto_tolerance=a.auto_tolerance, auto_max_samples=a.auto_max_samples)
     if a.out is None:
         report(data, None, "")
 

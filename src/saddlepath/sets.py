@@ -36,6 +36,7 @@ __all__ = [
     "Union",
     "Intersection",
     "Complement",
+    "Apart",
 ]
 
 
@@ -221,6 +222,47 @@ class Ball(SafeSet):
     def bounds(self):
         r = float(self.radius)
         return {d: (float(c) - r, float(c) + r) for d, c in zip(self._d, self._c)}
+
+
+@dataclass(frozen=True, eq=False)
+class Apart(SafeSet):
+    """Open set ``‖x[first] − x[second]‖ > distance``: two points kept apart (robots that must not meet).
+
+    The signed distance ``(‖x[first] − x[second]‖ − distance) / √2`` is the Euclidean distance to the
+    boundary in the coordinates of both points (the nearest boundary state moves each point half way)."""
+
+    first: Sequence[int]
+    second: Sequence[int]
+    distance: float
+    _a: tuple[int, ...] = field(init=False, repr=False)
+    _b: tuple[int, ...] = field(init=False, repr=False)
+
+    def __post_init__(self):
+        a, b = tuple(int(d) for d in self.first), tuple(int(d) for d in self.second)
+        if len(a) != len(b) or not a:
+            raise ValueError(f"Apart: first={a} and second={b} must name the same, non-zero number of coordinates")
+        _dims(a + b, len(a) + len(b))
+        if not float(self.distance) > 0:
+            raise ValueError(f"Apart: distance must be positive, got {self.distance}")
+        object.__setattr__(self, "_a", a)
+        object.__setattr__(self, "_b", b)
+
+    def _gap2(self, x):
+        return _sumsq(_take(x, self._a) - _take(x, self._b))
+
+    def signed_distance(self, x):
+        r = jnp.sqrt(self._gap2(x) + jnp.finfo(x.dtype).tiny)  # safe norm: differentiable where the points meet
+        return (r - float(self.distance)) * float(np.sqrt(0.5))
+
+    def margin(self, x):
+        return self._gap2(x) - float(self.distance) ** 2
+
+    def key(self):
+        return ("Apart", self._a, self._b, float(self.distance))
+
+    @property
+    def coords(self):
+        return frozenset(self._a + self._b)
 
 
 @dataclass(frozen=True, eq=False)

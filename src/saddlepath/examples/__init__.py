@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..game import Game
+from .arena import ARENA_START, arena
+from .arena import plot_runs as _plot_arena
 from .corridor import CORRIDOR_START, corridor
 from .corridor import plot_runs as _plot_corridor
 from .cross_axes import CROSS_AXES_START, cross_axes
@@ -31,7 +33,8 @@ from .unicycle import UNICYCLE_OBSTACLES, UNICYCLE_OUTER, unicycle
 from .unicycle import plot_runs as _plot_unicycle
 
 __all__ = ["Example", "register", "unregister", "get", "names", "canonical_name", "REGISTRY", "EXAMPLES", "START",
-           "unicycle", "pursuit_evasion", "double_integrator", "interval", "corridor", "strong_adversary", "cross_axes",
+           "unicycle", "pursuit_evasion", "double_integrator", "interval", "corridor", "arena", "strong_adversary",
+           "cross_axes",
            "UNICYCLE_OBSTACLES", "UNICYCLE_OUTER"]
 
 
@@ -116,6 +119,7 @@ register(Example("pursuit-evasion", pursuit_evasion, start=(0.3, 0.3), plot=_plo
 register(Example("double-integrator", double_integrator, start=(0.3, 0.3, 0.0, 0.0), plot=_plot_double_integrator))
 register(Example("interval", interval, start=(0.0,), plot=_plot_interval))
 register(Example("corridor", corridor, start=CORRIDOR_START, plot=_plot_corridor))
+register(Example("arena", arena, start=ARENA_START, plot=_plot_arena))  # 12 states: three robots
 # outside Assumption 1 (no λ): references for the HJI grid solver, saddlepath.pde.solve_hji
 register(Example("strong-adversary", strong_adversary, start=STRONG_ADVERSARY_START))
 register(Example("cross-axes", cross_axes, start=CROSS_AXES_START))
