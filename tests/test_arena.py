@@ -43,7 +43,7 @@ def test_apart_is_the_distance_to_the_pair_boundary():
 def test_the_arena_couples_the_robots_and_keeps_assumption_one():
     game = arena()
     assert game.n == 12 and game.lam == pytest.approx(1.0, rel=1e-12)
-    assert get("arena").factory is arena and START["arena"] == ARENA_START
+    assert get("arena").factory is arena and START["arena"] == ARENA_START and not get("arena").demo
     x = np.array(ARENA_START)
     assert game.safe_set.contains(x)
     for i, j in itertools.combinations(range(3), 2):  # two robots that meet leave the set
@@ -51,6 +51,7 @@ def test_the_arena_couples_the_robots_and_keeps_assumption_one():
         y[4 * j:4 * j + 2] = y[4 * i:4 * i + 2] + 0.1
         assert not game.safe_set.contains(y)
     assert isinstance(arena(separation=0.0).safe_set, Box)
+    assert arena(eta=5.0).structure.key == game.structure.key  # equal arenas share compiled kernels
     assert len(arena_start(5)) == 20 and arena(robots=5).n == 20
     with pytest.raises(ValueError, match="Assumption 1 needs sigma"):
         arena(sigma=1.2)

@@ -43,6 +43,9 @@ def main(argv=None) -> int:
     print("== saddle point at the start states (10^4 samples, proposal='auto', with the reliability verdict) ==")
     for name in examples.names():
         example = examples.get(name)
+        if not example.demo:
+            print(f"-- {name}: not solved here (its first call compiles for minutes; saddlepath solve {name})")
+            continue
         game = example.factory()
         x0 = example.start
         try:

@@ -45,12 +45,14 @@ class Example:
     ``factory(**params)`` builds the :class:`~saddlepath.Game` (the command line's ``--set NAME=VALUE``
     are its keyword arguments), ``start`` is the default start state, and ``plot(ax, rollouts, game, x0)``
     draws closed-loop runs (:class:`~saddlepath.Rollouts`) on a matplotlib axis (``None``: the first two
-    state coordinates, see :func:`saddlepath.drawing.plot_paths`)."""
+    state coordinates, see :func:`saddlepath.drawing.plot_paths`).  ``demo``: whether the demo solves it at
+    its start (``False`` for a game whose first call compiles for minutes)."""
 
     name: str
     factory: Callable[..., Game]
     start: tuple[float, ...]
     plot: Callable[[Any, Any, Game, Any], None] | None = None
+    demo: bool = True
 
 
 #: the registered examples by name (written with ``-``)
@@ -119,7 +121,7 @@ register(Example("pursuit-evasion", pursuit_evasion, start=(0.3, 0.3), plot=_plo
 register(Example("double-integrator", double_integrator, start=(0.3, 0.3, 0.0, 0.0), plot=_plot_double_integrator))
 register(Example("interval", interval, start=(0.0,), plot=_plot_interval))
 register(Example("corridor", corridor, start=CORRIDOR_START, plot=_plot_corridor))
-register(Example("arena", arena, start=ARENA_START, plot=_plot_arena))  # 12 states: three robots
+register(Example("arena", arena, start=ARENA_START, plot=_plot_arena, demo=False))  # 12 states: three robots
 # outside Assumption 1 (no λ): references for the HJI grid solver, saddlepath.pde.solve_hji
 register(Example("strong-adversary", strong_adversary, start=STRONG_ADVERSARY_START))
 register(Example("cross-axes", cross_axes, start=CROSS_AXES_START))

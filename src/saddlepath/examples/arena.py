@@ -21,6 +21,7 @@ far field, two grids for the grid error).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -66,6 +67,24 @@ def _r_v(sigma: float, lam: float, r_u: float) -> float:
     return 1.0 / inv
 
 
+@functools.cache
+def _functions(robots: int, c: float, q: float):
+    """The drift and the state cost, made once per ``(robots, c, q)``: equal arenas share compiled kernels
+    (a game's structure is keyed by its functions)."""
+
+    def f(x, t):  # dp = v, dv = −c v, written per row (no gathers: XLA keeps the loop fused)
+        rows = []
+        for k in range(robots):
+            vx, vy = x[4 * k + 2], x[4 * k + 3]
+            rows += [vx, vy, -c * vx, -c * vy]
+        return jnp.stack(rows)
+
+    def V(x, t):
+        return q * sum(x[4 * k + 2] ** 2 + x[4 * k + 3] ** 2 for k in range(robots))
+
+    return f, V
+
+
 def arena(robots: int = 3, half_width: float = 1.0, separation: float = 0.3, damping: float = 1.0,
           sigma: float = 0.7, lam: float = 1.0, r_u: float = 1.0, q: float = 0.1, eta: float = 3.0,
           T: float = 2.0, dt: float = 0.01) -> Game:
@@ -87,16 +106,7 @@ def arena(robots: int = 3, half_width: float = 1.0, separation: float = 0.3, dam
         for i, j in itertools.combinations(range(robots), 2):
             safe = safe & Apart((4 * i, 4 * i + 1), (4 * j, 4 * j + 1), sep)
 
-    def f(x, t):  # dp = v, dv = −c v, written per row (no gathers: XLA keeps the loop fused)
-        rows = []
-        for k in range(robots):
-            vx, vy = x[4 * k + 2], x[4 * k + 3]
-            rows += [vx, vy, -c * vx, -c * vy]
-        return jnp.stack(rows)
-
-    def V(x, t):
-        return qq * sum(x[4 * k + 2] ** 2 + x[4 * k + 3] ** 2 for k in range(robots))
-
+    f, V = _functions(robots, c, qq)
     r_v = _r_v(float(sigma), float(lam), float(r_u))
     return Game(f=f, G_u=G, G_v=G, Sigma=float(sigma) * G, R_u=float(r_u) * np.eye(2 * robots),
                 R_v=r_v * np.eye(2 * robots), V=V, safe_set=safe, eta=eta, T=T, dt=dt, name=f"arena-{n}",
@@ -117,7 +127,8 @@ def axis_game(game: Game) -> Game:
 @dataclass(frozen=True)
 class ArenaReference:
     """The exact saddle point of a decoupled :func:`arena` game (``separation = 0``) at one state:
-    ``J``, ``u*``, ``log ξ``; ``grid_error`` the two grids' difference in ``J`` (summed over the axes),
+    ``J``, ``u*``, ``log ξ``; ``grid_error`` the two Richardson extrapolations' difference in ``J`` (summed
+    over the axes),
     ``exit_bound`` the relative error of the product form in ``ξ``."""
 
     J: float

@@ -30,6 +30,7 @@ differences, second order), at two grids; their difference is reported as ``grid
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -66,14 +67,9 @@ def subsystems(n: int) -> list[Subsystem]:
     return [Subsystem(a=0.5 + 0.5 * (i % 3), q=0.5 * (1 + i % 2), sigma=0.4 + 0.05 * (i % 4)) for i in range(n)]
 
 
-def decoupled(n: int = 12, lam: float = 0.5, eta: float | None = None, T: float = 1.0, dt: float = 0.01,
-              parts: list[Subsystem] | None = None) -> Game:
-    """The ``n``-coordinate game (``parts`` default :func:`subsystems`), ``η = 40 λ`` unless given."""
-    parts = subsystems(n) if parts is None else list(parts)
-    if len(parts) != n:
-        raise ValueError(f"{len(parts)} subsystems for n = {n}")
-    eta = 40.0 * lam if eta is None else float(eta)
-    a_list, q_list = [float(p.a) for p in parts], [float(p.q) for p in parts]
+@functools.cache
+def _functions(a_list: tuple[float, ...], q_list: tuple[float, ...]):
+    """The drift and the state cost, made once per set of numbers: equal games share compiled kernels."""
 
     def f(x, t):  # the numbers made in the state's dtype, so that float32 and float64 traces agree
         return -jnp.asarray(a_list, x.dtype) * x
@@ -81,6 +77,17 @@ def decoupled(n: int = 12, lam: float = 0.5, eta: float | None = None, T: float 
     def V(x, t):
         return jnp.sum(jnp.asarray(q_list, x.dtype) * x * x)
 
+    return f, V
+
+
+def decoupled(n: int = 12, lam: float = 0.5, eta: float | None = None, T: float = 1.0, dt: float = 0.01,
+              parts: list[Subsystem] | None = None) -> Game:
+    """The ``n``-coordinate game (``parts`` default :func:`subsystems`), ``η = 40 λ`` unless given."""
+    parts = subsystems(n) if parts is None else list(parts)
+    if len(parts) != n:
+        raise ValueError(f"{len(parts)} subsystems for n = {n}")
+    eta = 40.0 * lam if eta is None else float(eta)
+    f, V = _functions(tuple(float(p.a) for p in parts), tuple(float(p.q) for p in parts))
     return Game(f=f, G_u=np.eye(n), G_v=np.eye(n), Sigma=np.diag([p.sigma for p in parts]),
                 R_u=np.diag([p.r_u for p in parts]), R_v=np.diag([p.r_v(lam) for p in parts]), V=V,
                 safe_set=Box([-1.0] * n, [1.0] * n), eta=eta, T=T, dt=dt, name=f"decoupled-{n}",
