@@ -15,8 +15,8 @@ of ``2·robots`` intervals ``|p_{k,a}| < L``, one per robot and axis, and each a
 is an independent 2-D subsystem with the same dynamics and costs.  As in
 :mod:`~saddlepath.examples.decoupled`, ``ξ = ∏ ξ_{k,a}`` up to ``(2·robots + 1) e^{−η/λ}``, ``J`` is the
 sum of the axes' values and ``u*`` acts on each axis as in its own game.  :func:`arena_reference` solves
-the axis game once by :func:`saddlepath.pde.solve` (the velocity truncated at ``±v_max`` with a zero-flux
-far field, two grids for the grid error).
+the axis game by :func:`saddlepath.pde.solve` (the velocity truncated at ``±v_max`` with a zero-flux far
+field) on three grids in ``p``, with two Richardson steps.
 """
 
 from __future__ import annotations
