@@ -33,6 +33,7 @@ from .. import pde
 from ..drawing import mark_start, run_paths
 from ..game import Game
 from ..sets import Apart, Box
+from .decoupled import adversary_cost, exit_bound
 
 __all__ = ["arena", "arena_start", "axis_game", "ArenaReference", "arena_reference", "plot_runs", "ARENA_START", "PLOT_RUNS"]
 
@@ -57,14 +58,6 @@ def _velocity_rows(robots: int) -> np.ndarray:
     for k in range(robots):
         G[4 * k + 2, 2 * k] = G[4 * k + 3, 2 * k + 1] = 1.0
     return G
-
-
-def _r_v(sigma: float, lam: float, r_u: float) -> float:
-    inv = 1.0 / r_u - sigma ** 2 / lam
-    if not inv > 0:
-        raise ValueError(f"sigma = {sigma} is too large for lam = {lam} and r_u = {r_u}: "
-                         f"Assumption 1 needs sigma**2 < lam / r_u = {lam / r_u:.4g}")
-    return 1.0 / inv
 
 
 @functools.cache
@@ -107,7 +100,7 @@ def arena(robots: int = 3, half_width: float = 1.0, separation: float = 0.3, dam
             safe = safe & Apart((4 * i, 4 * i + 1), (4 * j, 4 * j + 1), sep)
 
     f, V = _functions(robots, c, qq)
-    r_v = _r_v(float(sigma), float(lam), float(r_u))
+    r_v = adversary_cost(float(sigma), float(lam), float(r_u))
     return Game(f=f, G_u=G, G_v=G, Sigma=float(sigma) * G, R_u=float(r_u) * np.eye(2 * robots),
                 R_v=r_v * np.eye(2 * robots), V=V, safe_set=safe, eta=eta, T=T, dt=dt, name=f"arena-{n}",
                 params=dict(robots=robots, half_width=L, separation=sep, damping=c, sigma=float(sigma),
@@ -119,7 +112,7 @@ def axis_game(game: Game) -> Game:
     p = game.params
     c, q, L = p["damping"], p["q"], p["half_width"]
     return Game(f=lambda x, t: jnp.stack([x[1], -c * x[1]]), G_u=[[0.0], [1.0]], G_v=[[0.0], [1.0]],
-                Sigma=[[0.0], [p["sigma"]]], R_u=p["r_u"], R_v=_r_v(p["sigma"], p["lam"], p["r_u"]),
+                Sigma=[[0.0], [p["sigma"]]], R_u=p["r_u"], R_v=adversary_cost(p["sigma"], p["lam"], p["r_u"]),
                 V=lambda x, t: q * x[1] ** 2, safe_set=Box([-L], [L], dims=(0,)), eta=p["eta"], T=p["T"],
                 dt=p["dt"])
 
@@ -168,9 +161,8 @@ def arena_reference(game: Game, x, nodes: int = 201, v_nodes: int = 161, v_max: 
     J_a, J_b = 2 * J2 - J1, 2 * J3 - J2
     J = float(J_b.sum())
     log_xi = -J / lam
-    bound = (2 * p["robots"] + 1) * math.exp(-p["eta"] / lam - log_xi) if log_xi > -700 else math.inf
     return ArenaReference(J=J, u=2 * u3 - u2, log_xi=log_xi, grid_error=float(np.abs(J_b - J_a).sum()),
-                          exit_bound=bound)
+                          exit_bound=exit_bound(2 * p["robots"], p["eta"], lam, log_xi))
 
 
 _COLOURS = ("tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:cyan", "tab:olive")

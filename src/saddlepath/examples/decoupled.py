@@ -41,7 +41,8 @@ from .. import pde
 from ..game import Game
 from ..sets import Box
 
-__all__ = ["Subsystem", "subsystems", "decoupled", "subsystem_game", "ProductReference", "product_reference"]
+__all__ = ["Subsystem", "adversary_cost", "exit_bound", "subsystems",
+           "decoupled", "subsystem_game", "ProductReference", "product_reference"]
 
 
 @dataclass(frozen=True)
@@ -55,11 +56,23 @@ class Subsystem:
 
     def r_v(self, lam: float) -> float:
         """The adversary's cost that makes ``σ² = λ (1/R_u − 1/R_v)`` (Assumption 1)."""
-        inv = 1.0 / self.r_u - self.sigma ** 2 / lam
-        if not inv > 0:
-            raise ValueError(f"sigma = {self.sigma} is too large for lambda = {lam} and r_u = {self.r_u}: "
-                             f"Assumption 1 needs sigma**2 < lambda / r_u = {lam / self.r_u:.4g}")
-        return 1.0 / inv
+        return adversary_cost(self.sigma, lam, self.r_u)
+
+
+def adversary_cost(sigma: float, lam: float, r_u: float) -> float:
+    """``R_v = 1 / (1/R_u − σ²/λ)``: the adversary's cost of a channel with noise ``σ`` and agent's cost ``R_u``
+    under one ``λ`` (Assumption 1 needs ``σ² < λ / R_u``, checked)."""
+    inv = 1.0 / r_u - sigma ** 2 / lam
+    if not inv > 0:
+        raise ValueError(f"sigma = {sigma} is too large for lambda = {lam} and r_u = {r_u}: "
+                         f"Assumption 1 needs sigma**2 < lambda / r_u = {lam / r_u:.4g}")
+    return 1.0 / inv
+
+
+def exit_bound(factors: int, eta: float, lam: float, log_xi: float) -> float:
+    """The relative error of a product of ``factors`` independent ``ξ_i`` in ``ξ``: ``(factors + 1) e^{−η/λ} / ξ``
+    (module docstring), ``inf`` where ``ξ`` underflows."""
+    return (factors + 1) * math.exp(-float(eta) / lam - log_xi) if log_xi > -700 else math.inf
 
 
 def subsystems(n: int) -> list[Subsystem]:
@@ -137,5 +150,5 @@ def product_reference(game: Game, x, parts: list[Subsystem] | None = None, nodes
         ui, vi = fine.controls(xi_, game.t0)
         u[i], v[i] = float(np.ravel(ui)[0]), float(np.ravel(vi)[0])
     log_xi = float(-J.sum() / lam)
-    bound = (n + 1) * math.exp(-float(game.eta) / lam - log_xi) if log_xi > -700 else math.inf
-    return ProductReference(J=float(J.sum()), u=u, v=v, log_xi=log_xi, grid_error=float(err.sum()), exit_bound=bound)
+    return ProductReference(J=float(J.sum()), u=u, v=v, log_xi=log_xi, grid_error=float(err.sum()),
+                            exit_bound=exit_bound(n, game.eta, lam, log_xi))
